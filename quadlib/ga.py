@@ -1,0 +1,178 @@
+"""Genetic-algorithm tuning of the cascade PD gains, thesis section 4.2.3, eqs. (4.14)-(4.20).
+
+The search variable is the 12-gain vector Theta of (4.14) reduced by the symmetry of section 4.2.1.2
+(k_x = k_y, k_phi = k_theta) to 8 free gains.  The cost is J_G = J_x + J_y + J_z + J_phi + J_theta + J_psi
+with the ISE/ISC weights w1 + w2 = 1.  The GA itself is pymoo's single-objective ``GA`` (tournament
+selection, simulated-binary crossover, polynomial mutation, elitist survival), seeded through its own
+``numpy.random.Generator``.  Each generation's whole population is simulated in ONE vectorised closed-loop
+pass (the PD controller and the plant broadcast over a batch of quadrotors).
+
+Choices the thesis leaves open (also in ``quadlib.choices``): w1 = 0.9, w2 = 0.1; the thrust ISC term
+penalises the corrective thrust u1 - m g (the hover thrust m g is a constant no gain can change, and would
+otherwise dominate J_G); the integrals are Riemann sums over the control samples.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymoo.algorithms.soo.nonconvex.ga import GA
+from pymoo.core.callback import Callback
+from pymoo.core.problem import Problem
+from pymoo.optimize import minimize
+from tqdm.auto import tqdm
+
+from quadlib._validate import finite_array, positive, positive_int
+from quadlib.model import SingularityError
+from quadlib.params import InputLimits, QuadParams
+from quadlib.pd import FREE_GAIN_NAMES, CascadePD, PDGains
+from quadlib.sim import run_closed_loop
+
+#: Per-axis cost names of (4.15)-(4.20).
+COST_TERMS = ("J_x", "J_y", "J_z", "J_phi", "J_theta", "J_psi")
+#: Cost given to a gain set whose closed loop diverges (documented penalty, never silently dropped).
+DIVERGED_COST = 1.0e6
+
+
+@dataclass(frozen=True)
+class GAConfig:
+    """Settings of the GA tuning.
+
+    Attributes
+    ----------
+    generations, population : GA size (thesis: 15 x 15)
+    w1, w2 : ISE and ISC weights of (4.15)-(4.20), w1 + w2 = 1 (not given in the thesis: our choice)
+    t_final : simulated horizon t_f of the cost integrals [s]
+    dt : PD control period [s]
+    lower, upper : search box of the 8 free gains, order of ``quadlib.pd.FREE_GAIN_NAMES``
+    seed : seed of the GA's random generator
+    """
+
+    generations: int = 15
+    population: int = 15
+    w1: float = 0.9
+    w2: float = 0.1
+    t_final: float = 60.0
+    dt: float = 0.01
+    lower: tuple = (0.01, 0.01, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
+    upper: tuple = (2.0, 2.0, 20.0, 5.0, 20.0, 5.0, 20.0, 5.0)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive_int("GAConfig.generations", self.generations)
+        positive_int("GAConfig.population", self.population, minimum=2)
+        for name in ("w1", "w2"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"GAConfig.{name} must lie in [0, 1], got {v}")
+        if abs(self.w1 + self.w2 - 1.0) > 1e-12:
+            raise ValueError(f"GAConfig.w1 + w2 must equal 1 (section 4.2.3.1), got {self.w1} + {self.w2}")
+        positive("GAConfig.t_final", self.t_final)
+        positive("GAConfig.dt", self.dt)
+        lo = finite_array("GAConfig.lower", self.lower, (len(FREE_GAIN_NAMES),))
+        hi = finite_array("GAConfig.upper", self.upper, (len(FREE_GAIN_NAMES),))
+        if np.any(lo < 0) or np.any(hi <= lo):
+            raise ValueError(f"GAConfig bounds must satisfy 0 <= lower < upper, got lower={lo}, upper={hi}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"GAConfig.seed must be a non-negative integer, got {self.seed!r}")
+
+
+def cost_terms(gains, reference, x0, config: GAConfig, params: QuadParams = QuadParams(),
+               limits: InputLimits = InputLimits()) -> np.ndarray:
+    """Per-axis costs (4.15)-(4.20) for a batch of gain sets ``(B, 8)`` -> array ``(B, 6)``.
+
+    All B closed loops are simulated together.  If the batch fails numerically (a diverging gain set
+    reaching the Euler singularity), each gain set is re-simulated alone and the diverging ones get
+    :data:`DIVERGED_COST` on every term.
+    """
+    g = np.atleast_2d(finite_array("gains", gains))
+    x0_batch = np.broadcast_to(np.asarray(x0, dtype=float), (g.shape[0], 12)).copy()
+    try:
+        return _simulate_costs(g, reference, x0_batch, config, params, limits)
+    except (SingularityError, FloatingPointError):
+        if g.shape[0] == 1:
+            return np.full((1, len(COST_TERMS)), DIVERGED_COST)
+        return np.vstack([cost_terms(row, reference, x0_batch[i], config, params, limits)
+                          for i, row in enumerate(g)])
+
+
+def _simulate_costs(g, reference, x0_batch, config, params, limits) -> np.ndarray:
+    pd = CascadePD(g, reference, config.dt, params, limits)
+    with np.errstate(over="raise", invalid="raise"):
+        res = run_closed_loop(pd, reference, x0_batch, config.t_final, config.dt, params, record_signals=True)
+    s, dt, w1, w2 = res.signals, config.dt, config.w1, config.w2
+    u = s["u"]  # (K, B, 4)
+    corrective_thrust = u[..., 0] - params.hover_thrust
+    terms = np.stack([
+        w1 * np.sum(s["e_xb"] ** 2, axis=0) * dt,                                         # (4.15)
+        w1 * np.sum(s["e_yb"] ** 2, axis=0) * dt,                                         # (4.16)
+        np.sum(w1 * s["e_z"] ** 2 + w2 * corrective_thrust ** 2, axis=0) * dt,           # (4.17)
+        np.sum(w1 * s["e_phi"] ** 2 + w2 * u[..., 1] ** 2, axis=0) * dt,                  # (4.18)
+        np.sum(w1 * s["e_theta"] ** 2 + w2 * u[..., 2] ** 2, axis=0) * dt,                # (4.19)
+        np.sum(w1 * s["e_psi"] ** 2 + w2 * u[..., 3] ** 2, axis=0) * dt,                  # (4.20)
+    ], axis=-1)
+    return np.where(np.isfinite(terms), terms, DIVERGED_COST)
+
+
+def total_cost(gains, reference, x0, config: GAConfig, params: QuadParams = QuadParams(),
+               limits: InputLimits = InputLimits()) -> np.ndarray:
+    """J_G of (4.14) for a batch of gain sets ``(B, 8)`` -> ``(B,)``."""
+    return cost_terms(gains, reference, x0, config, params, limits).sum(axis=-1)
+
+
+class _PDTuningProblem(Problem):
+    def __init__(self, reference, x0, config, params, limits):
+        super().__init__(n_var=len(FREE_GAIN_NAMES), n_obj=1,
+                         xl=np.asarray(config.lower, float), xu=np.asarray(config.upper, float))
+        self._args = (reference, x0, config, params, limits)
+        self.n_simulations = 0
+
+    def _evaluate(self, X, out, *args, **kwargs):
+        out["F"] = total_cost(X, *self._args)[:, None]
+        self.n_simulations += X.shape[0]
+
+
+class _History(Callback):
+    def __init__(self, progress):
+        super().__init__()
+        self.progress = progress
+        self.best_per_generation: list[float] = []
+        self.initial_population_costs: np.ndarray | None = None
+
+    def notify(self, algorithm):
+        F = algorithm.pop.get("F")[:, 0]
+        if self.initial_population_costs is None:
+            self.initial_population_costs = F.copy()
+        self.best_per_generation.append(float(algorithm.opt.get("F")[0, 0]))
+        self.progress.update(1)
+        self.progress.set_postfix(best_JG=f"{self.best_per_generation[-1]:.4g}")
+
+
+@dataclass
+class GAResult:
+    """Outcome of :func:`tune_pd`: best gains, J_G and its terms, the history of the best cost."""
+
+    gains: PDGains
+    cost: float
+    cost_terms: dict[str, float]
+    best_per_generation: list[float]
+    initial_population_best: float
+    n_simulations: int
+    config: GAConfig = field(repr=False)
+
+
+def tune_pd(reference, x0, config: GAConfig = GAConfig(), params: QuadParams = QuadParams(),
+            limits: InputLimits = InputLimits(), progress: bool = True) -> GAResult:
+    """Run the GA of section 4.2.3 and return the best gains (deterministic for a given ``config.seed``)."""
+    problem = _PDTuningProblem(reference, x0, config, params, limits)
+    algorithm = GA(pop_size=config.population, eliminate_duplicates=True)
+    with tqdm(total=config.generations, desc="GA generations", disable=not progress) as bar:
+        history = _History(bar)
+        res = minimize(problem, algorithm, ("n_gen", config.generations), seed=config.seed,
+                       callback=history, verbose=False, copy_algorithm=False)
+    best = PDGains.from_array(np.asarray(res.X, dtype=float))
+    terms = cost_terms(best.as_array(), reference, x0, config, params, limits)[0]
+    return GAResult(gains=best, cost=float(terms.sum()), cost_terms=dict(zip(COST_TERMS, map(float, terms))),
+                    best_per_generation=history.best_per_generation,
+                    initial_population_best=float(np.min(history.initial_population_costs)),
+                    n_simulations=problem.n_simulations, config=config)

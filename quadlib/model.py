@@ -1,0 +1,323 @@
+"""The quadrotor model of thesis chapter 3: ONE definition of eq. (3.30), numeric and symbolic.
+
+State order is eq. (3.24), ``X = [x y z xdot ydot zdot phi theta psi p q r]``; inputs are eq. (3.25),
+``U = [T M_phi M_theta M_psi]``.  Use the named indices :class:`State` and :class:`Input` instead of bare
+numbers.
+
+The right-hand side is written once, in :func:`_rhs_components`, over abstract ``sin``/``cos``/``tan``.
+:func:`dynamics` evaluates it with NumPy (also on batches ``(..., 12)``, which the GA uses to simulate a
+whole population at once) or with CasADi symbols (``SX``/``MX``), which the NMPC and the EKF use for their
+prediction models and automatic-differentiation Jacobians.  The plant, the NMPC and the EKF therefore
+share the same equations by construction.
+"""
+from __future__ import annotations
+
+from enum import IntEnum
+from functools import lru_cache
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from quadlib._validate import finite_array, positive, positive_int
+from quadlib.params import QuadParams
+
+
+class State(IntEnum):
+    """Indices of the state vector, eq. (3.24)."""
+
+    X = 0
+    Y = 1
+    Z = 2
+    XDOT = 3
+    YDOT = 4
+    ZDOT = 5
+    PHI = 6
+    THETA = 7
+    PSI = 8
+    P = 9
+    Q = 10
+    R = 11
+
+
+class Input(IntEnum):
+    """Indices of the input vector, eq. (3.25)."""
+
+    T = 0
+    M_PHI = 1
+    M_THETA = 2
+    M_PSI = 3
+
+
+N_STATES = len(State)
+N_INPUTS = len(Input)
+STATE_NAMES = ("x", "y", "z", "xdot", "ydot", "zdot", "phi", "theta", "psi", "p", "q", "r")
+STATE_UNITS = ("m", "m", "m", "m/s", "m/s", "m/s", "rad", "rad", "rad", "rad/s", "rad/s", "rad/s")
+INPUT_NAMES = ("T", "M_phi", "M_theta", "M_psi")
+INPUT_UNITS = ("N", "N m", "N m", "N m")
+#: Measured states of eq. (3.29): GPS position and AHRS attitude.
+MEASURED_STATES = (State.X, State.Y, State.Z, State.PHI, State.THETA, State.PSI)
+#: Output states of eq. (3.27).
+OUTPUT_STATES = (State.X, State.Y, State.Z, State.PSI)
+#: |theta| beyond which the Euler-angle kinematics (3.20) are considered singular [rad].
+THETA_SINGULAR = np.pi / 2 - 1e-3
+
+
+class SingularityError(RuntimeError):
+    """Raised when the pitch angle reaches the Euler-angle singularity theta = +-pi/2 of (3.20)."""
+
+
+def _rhs_components(x, u, p: QuadParams, sin, cos, tan) -> list:
+    """Right-hand side F(X, U) of eq. (3.30), one entry per state, for any array/symbol library."""
+    phi, theta, psi = x[State.PHI], x[State.THETA], x[State.PSI]
+    pr, qr, rr = x[State.P], x[State.Q], x[State.R]  # body rates p, q, r
+    thrust = u[Input.T]
+    s_phi, c_phi = sin(phi), cos(phi)
+    s_th, c_th = sin(theta), cos(theta)
+    s_psi, c_psi = sin(psi), cos(psi)
+    return [
+        x[State.XDOT],                                              # (3.30) x1' = x4
+        x[State.YDOT],                                              #        x2' = x5
+        x[State.ZDOT],                                              #        x3' = x6
+        (s_psi * s_phi + c_psi * c_phi * s_th) * thrust / p.m,      # (3.10) x-acceleration
+        (c_phi * s_psi * s_th - c_psi * s_phi) * thrust / p.m,      # (3.10) y-acceleration
+        c_th * c_phi * thrust / p.m - p.g,                          # (3.10) z-acceleration
+        pr + s_phi * tan(theta) * qr + c_phi * tan(theta) * rr,     # (3.19)-(3.20) phi'
+        c_phi * qr - s_phi * rr,                                    #               theta'
+        s_phi / c_th * qr + c_phi / c_th * rr,                      #               psi'
+        u[Input.M_PHI] / p.Ix - qr * rr / p.Ix * (p.Iz - p.Iy),     # (3.16) p'
+        u[Input.M_THETA] / p.Iy - pr * rr / p.Iy * (p.Ix - p.Iz),   #        q'
+        u[Input.M_PSI] / p.Iz - pr * qr / p.Iz * (p.Iy - p.Ix),     #        r'
+    ]
+
+
+def _is_casadi(obj) -> bool:
+    return isinstance(obj, (ca.SX, ca.MX, ca.DM))
+
+
+def dynamics_unchecked(x: np.ndarray, u: np.ndarray, params: QuadParams) -> np.ndarray:
+    """F(X, U) of (3.30) for NumPy arrays of shape ``(..., 12)`` and ``(..., 4)``, without validation.
+
+    The simulation loops call this; user code should call :func:`dynamics`.
+    """
+    xs = np.moveaxis(x, -1, 0)
+    us = np.moveaxis(u, -1, 0)
+    return np.stack(_rhs_components(xs, us, params, np.sin, np.cos, np.tan), axis=-1)
+
+
+def dynamics(x, u, params: QuadParams = QuadParams()):
+    """State derivative F(X, U) of eq. (3.30).
+
+    Parameters
+    ----------
+    x : state, shape ``(12,)`` or a batch ``(..., 12)``, order of (3.24); or a CasADi ``SX``/``MX`` column
+    u : input ``[T, M_phi, M_theta, M_psi]`` in [N, N m, N m, N m], shape ``(4,)`` or ``(..., 4)``
+    params : :class:`QuadParams`
+
+    Returns
+    -------
+    NumPy array of the same leading shape as ``x`` with last dimension 12 (for NumPy input), or a 12-by-1
+    CasADi expression (for symbolic input).
+    """
+    if _is_casadi(x) or _is_casadi(u):
+        if x.shape != (N_STATES, 1) or u.shape != (N_INPUTS, 1):
+            raise ValueError(f"symbolic x must be 12x1 and u 4x1, got {x.shape} and {u.shape}")
+        return ca.vertcat(*_rhs_components(x, u, params, ca.sin, ca.cos, ca.tan))
+    x_arr = finite_array("x", x)
+    u_arr = finite_array("u", u)
+    if x_arr.shape[-1:] != (N_STATES,):
+        raise ValueError(f"x must have last dimension 12 (state of eq. 3.24), got shape {x_arr.shape}")
+    if u_arr.shape[-1:] != (N_INPUTS,):
+        raise ValueError(f"u must have last dimension 4 (input of eq. 3.25), got shape {u_arr.shape}")
+    return dynamics_unchecked(x_arr, u_arr, params)
+
+
+@lru_cache(maxsize=32)
+def casadi_dynamics(params: QuadParams = QuadParams()) -> ca.Function:
+    """CasADi function ``F(x[12], u[4]) -> xdot[12]`` of (3.30), built once per parameter set (SX)."""
+    x = ca.SX.sym("x", N_STATES)
+    u = ca.SX.sym("u", N_INPUTS)
+    return ca.Function("F", [x, u], [dynamics(x, u, params)], ["x", "u"], ["xdot"])
+
+
+# --- fixed-step discretisations (generic: NumPy arrays or CasADi expressions) -------------------------
+
+def euler_step(f: Callable, x, u, dt: float):
+    """Explicit Euler step of eq. (4.47): X(k+1) = X(k) + T F(X(k), U(k))."""
+    return x + dt * f(x, u)
+
+
+def rk4_step(f: Callable, x, u, dt: float):
+    """Classical fourth-order Runge-Kutta step with the input held constant (zero-order hold)."""
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * dt * k1, u)
+    k3 = f(x + 0.5 * dt * k2, u)
+    k4 = f(x + dt * k3, u)
+    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+_STEPPERS = {"euler": euler_step, "rk4": rk4_step}
+
+
+@lru_cache(maxsize=64)
+def discrete_dynamics(params: QuadParams = QuadParams(), dt: float = 0.05, method: str = "euler",
+                      substeps: int = 1) -> ca.Function:
+    """CasADi function ``f(x, u) -> x_next`` of the model discretised over ``dt`` seconds.
+
+    ``method='euler'`` with ``substeps=1`` is the thesis's prediction model (4.47)/(4.65).
+    """
+    positive("dt", dt)
+    positive_int("substeps", substeps)
+    if method not in _STEPPERS:
+        raise ValueError(f"method must be one of {sorted(_STEPPERS)}, got {method!r}")
+    F = casadi_dynamics(params)
+    x = ca.SX.sym("x", N_STATES)
+    u = ca.SX.sym("u", N_INPUTS)
+    h = dt / substeps
+    xn = x
+    for _ in range(substeps):
+        xn = _STEPPERS[method](F, xn, u, h)
+    return ca.Function("f_d", [x, u], [xn], ["x", "u"], ["x_next"])
+
+
+#: Largest plant integration step [s]; a control period is split into ceil(dt / PLANT_MAX_STEP) RK4 steps.
+PLANT_MAX_STEP = 0.01
+
+
+def plant_substeps(dt: float) -> int:
+    """Number of RK4 sub-steps the plant takes in one control period ``dt`` [s]."""
+    return max(1, int(np.ceil(positive("dt", dt) / PLANT_MAX_STEP - 1e-9)))
+
+
+def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, substeps: int | None = None) -> np.ndarray:
+    """Integrate the plant over one control period ``dt`` [s] with RK4 sub-steps (zero-order-hold input).
+
+    ``substeps`` defaults to :func:`plant_substeps`.  Works on one state ``(12,)`` or a batch ``(B, 12)``
+    (the CasADi function built from (3.30) is evaluated column-wise).  Raises :class:`SingularityError` if
+    the pitch angle reaches the Euler singularity and ``FloatingPointError`` on a non-finite state.
+    """
+    step = discrete_dynamics(params, float(dt), "rk4", substeps or plant_substeps(dt))
+    x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T)).T.reshape(np.shape(x))
+    if np.any(np.abs(x_next[..., State.THETA]) >= THETA_SINGULAR):
+        raise SingularityError(
+            f"pitch angle reached the Euler-angle singularity |theta| >= pi/2 (theta = "
+            f"{np.max(np.abs(x_next[..., State.THETA])):.4f} rad); eq. (3.20) is undefined there")
+    if not np.all(np.isfinite(x_next)):
+        raise FloatingPointError("plant state became non-finite")
+    return x_next
+
+
+# --- kinematics helpers -------------------------------------------------------------------------------
+
+def rotation_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
+    """Body-to-earth rotation R = Rz(psi) Ry(theta) Rx(phi), eqs. (3.1)-(3.5)."""
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    cp, sp = np.cos(psi), np.sin(psi)
+    return np.array([
+        [cp * ct, cp * st * sf - cf * sp, sp * sf + cp * cf * st],
+        [ct * sp, cp * cf + sp * st * sf, cf * sp * st - cp * sf],
+        [-st, ct * sf, ct * cf],
+    ])
+
+
+def euler_rate_matrix(phi: float, theta: float) -> np.ndarray:
+    """E of eq. (3.18): body rates [p q r] = E [phi' theta' psi']."""
+    return np.array([
+        [1.0, 0.0, -np.sin(theta)],
+        [0.0, np.cos(phi), np.sin(phi) * np.cos(theta)],
+        [0.0, -np.sin(phi), np.cos(phi) * np.cos(theta)],
+    ])
+
+
+def euler_rate_matrix_inverse(phi: float, theta: float) -> np.ndarray:
+    """E^-1 of eq. (3.20): Euler-angle rates from body rates (theta != +-pi/2)."""
+    return np.array([
+        [1.0, np.sin(phi) * np.tan(theta), np.cos(phi) * np.tan(theta)],
+        [0.0, np.cos(phi), -np.sin(phi)],
+        [0.0, np.sin(phi) / np.cos(theta), np.cos(phi) / np.cos(theta)],
+    ])
+
+
+def euler_rates(x: np.ndarray) -> np.ndarray:
+    """Euler-angle rates [phi', theta', psi'] of state(s) ``x`` (..., 12), eq. (3.19), taken from (3.30)."""
+    phi, theta = x[..., State.PHI], x[..., State.THETA]
+    p, q, r = x[..., State.P], x[..., State.Q], x[..., State.R]
+    sf, cf, tt, ct = np.sin(phi), np.cos(phi), np.tan(theta), np.cos(theta)
+    return np.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, sf / ct * q + cf / ct * r], axis=-1)
+
+
+# --- rotor mixer (3.21)/(3.22) --------------------------------------------------------------------------
+
+def mixer_matrix(params: QuadParams = QuadParams()) -> np.ndarray:
+    """Matrix of eq. (3.21) mapping squared rotor speeds Omega_i^2 [rad^2/s^2] to [T M_phi M_theta M_psi]."""
+    kT, kt, l = params.k_thrust, params.k_torque, params.arm_length
+    return np.array([
+        [kT, kT, kT, kT],
+        [0.0, -kT * l, 0.0, kT * l],
+        [-kT * l, 0.0, kT * l, 0.0],
+        [kt, -kt, kt, -kt],
+    ])
+
+
+def inverse_mixer_matrix(params: QuadParams = QuadParams()) -> np.ndarray:
+    """Closed form of eq. (3.22), the inverse of (3.21).
+
+    The thesis prints the yaw column as +-1/(4 k_T); the exact inverse of (3.21) has +-1/(4 k_tau)
+    there (the yaw moment is produced by the drag coefficient k_tau).  We implement the exact inverse.
+    """
+    kT, kt, l = params.k_thrust, params.k_torque, params.arm_length
+    return np.array([
+        [1 / (4 * kT), 0.0, -1 / (2 * kT * l), 1 / (4 * kt)],
+        [1 / (4 * kT), -1 / (2 * kT * l), 0.0, -1 / (4 * kt)],
+        [1 / (4 * kT), 0.0, 1 / (2 * kT * l), 1 / (4 * kt)],
+        [1 / (4 * kT), 1 / (2 * kT * l), 0.0, -1 / (4 * kt)],
+    ])
+
+
+def rotor_speeds_squared(u, params: QuadParams = QuadParams()) -> np.ndarray:
+    """Squared rotor speeds Omega_i^2 [rad^2/s^2] for inputs ``u`` (4,), eq. (3.22)."""
+    return inverse_mixer_matrix(params) @ finite_array("u", u, (N_INPUTS,))
+
+
+def inputs_from_rotor_speeds(omega_sq, params: QuadParams = QuadParams()) -> np.ndarray:
+    """Inputs [T M_phi M_theta M_psi] from squared rotor speeds (4,), eq. (3.21)."""
+    return mixer_matrix(params) @ finite_array("omega_sq", omega_sq, (4,))
+
+
+# --- outputs and measurements ---------------------------------------------------------------------------
+
+def h_out(x):
+    """Output Y = h(X) = [x y z psi] of eq. (3.27)."""
+    return x[..., list(OUTPUT_STATES)]
+
+
+def h_mes(x):
+    """Measurement model Z = h_mes(X) = [x y z phi theta psi] of eq. (3.29).
+
+    Accepts NumPy arrays ``(..., 12)`` or a CasADi 12x1 column.
+    """
+    if _is_casadi(x):
+        return ca.vertcat(*[x[i] for i in MEASURED_STATES])
+    return np.asarray(x)[..., list(MEASURED_STATES)]
+
+
+def measurement_matrix() -> np.ndarray:
+    """H of eq. (4.78): the (constant) Jacobian of h_mes, shape (6, 12)."""
+    H = np.zeros((len(MEASURED_STATES), N_STATES))
+    for row, col in enumerate(MEASURED_STATES):
+        H[row, col] = 1.0
+    return H
+
+
+def hover_state(position=(0.0, 0.0, 0.0), yaw: float = 0.0) -> np.ndarray:
+    """Hover equilibrium state at ``position`` [m] with heading ``yaw`` [rad]."""
+    x = np.zeros(N_STATES)
+    x[[State.X, State.Y, State.Z]] = finite_array("position", position, (3,))
+    x[State.PSI] = yaw
+    return x
+
+
+def hover_input(params: QuadParams = QuadParams()) -> np.ndarray:
+    """Input holding hover: T = m g, zero moments."""
+    return np.array([params.hover_thrust, 0.0, 0.0, 0.0])
