@@ -120,15 +120,16 @@ def total_cost(gains, reference, x0, config: GAConfig, params: QuadParams = Quad
     return cost_terms(gains, reference, x0, config, params, limits).sum(axis=-1)
 
 
-class _PDTuningProblem(Problem):
-    def __init__(self, reference, x0, config, params, limits):
-        super().__init__(n_var=len(FREE_GAIN_NAMES), n_obj=1,
-                         xl=np.asarray(config.lower, float), xu=np.asarray(config.upper, float))
-        self._args = (reference, x0, config, params, limits)
+class _BatchProblem(Problem):
+    """A pymoo problem whose cost is evaluated for the whole population in one call."""
+
+    def __init__(self, batch_cost, lower, upper):
+        super().__init__(n_var=len(lower), n_obj=1, xl=np.asarray(lower, float), xu=np.asarray(upper, float))
+        self._batch_cost = batch_cost
         self.n_simulations = 0
 
     def _evaluate(self, X, out, *args, **kwargs):
-        out["F"] = total_cost(X, *self._args)[:, None]
+        out["F"] = np.asarray(self._batch_cost(X), dtype=float).reshape(-1, 1)
         self.n_simulations += X.shape[0]
 
 
@@ -145,7 +146,36 @@ class _History(Callback):
             self.initial_population_costs = F.copy()
         self.best_per_generation.append(float(algorithm.opt.get("F")[0, 0]))
         self.progress.update(1)
-        self.progress.set_postfix(best_JG=f"{self.best_per_generation[-1]:.4g}")
+        self.progress.set_postfix(best=f"{self.best_per_generation[-1]:.4g}")
+
+
+@dataclass
+class GASearch:
+    """Outcome of :func:`run_ga`: best point, its cost, best cost per generation, initial population's best."""
+
+    x: np.ndarray
+    cost: float
+    best_per_generation: list[float]
+    initial_population_best: float
+    n_evaluations: int
+
+
+def run_ga(batch_cost, lower, upper, generations: int, population: int, seed: int,
+           progress: bool = True, desc: str = "GA generations") -> GASearch:
+    """Minimise ``batch_cost(X: (B, n)) -> (B,)`` over the box [lower, upper] with pymoo's GA.
+
+    Deterministic for a given ``seed`` (pymoo draws from its own ``numpy.random.Generator``).
+    """
+    problem = _BatchProblem(batch_cost, lower, upper)
+    algorithm = GA(pop_size=population, eliminate_duplicates=True)
+    with tqdm(total=generations, desc=desc, disable=not progress) as bar:
+        history = _History(bar)
+        res = minimize(problem, algorithm, ("n_gen", generations), seed=seed,
+                       callback=history, verbose=False, copy_algorithm=False)
+    return GASearch(x=np.asarray(res.X, dtype=float), cost=float(np.asarray(res.F).ravel()[0]),
+                    best_per_generation=history.best_per_generation,
+                    initial_population_best=float(np.min(history.initial_population_costs)),
+                    n_evaluations=problem.n_simulations)
 
 
 @dataclass
@@ -164,15 +194,11 @@ class GAResult:
 def tune_pd(reference, x0, config: GAConfig = GAConfig(), params: QuadParams = QuadParams(),
             limits: InputLimits = InputLimits(), progress: bool = True) -> GAResult:
     """Run the GA of section 4.2.3 and return the best gains (deterministic for a given ``config.seed``)."""
-    problem = _PDTuningProblem(reference, x0, config, params, limits)
-    algorithm = GA(pop_size=config.population, eliminate_duplicates=True)
-    with tqdm(total=config.generations, desc="GA generations", disable=not progress) as bar:
-        history = _History(bar)
-        res = minimize(problem, algorithm, ("n_gen", config.generations), seed=config.seed,
-                       callback=history, verbose=False, copy_algorithm=False)
-    best = PDGains.from_array(np.asarray(res.X, dtype=float))
+    search = run_ga(lambda X: total_cost(X, reference, x0, config, params, limits),
+                    config.lower, config.upper, config.generations, config.population, config.seed, progress)
+    best = PDGains.from_array(search.x)
     terms = cost_terms(best.as_array(), reference, x0, config, params, limits)[0]
     return GAResult(gains=best, cost=float(terms.sum()), cost_terms=dict(zip(COST_TERMS, map(float, terms))),
-                    best_per_generation=history.best_per_generation,
-                    initial_population_best=float(np.min(history.initial_population_costs)),
-                    n_simulations=problem.n_simulations, config=config)
+                    best_per_generation=search.best_per_generation,
+                    initial_population_best=search.initial_population_best,
+                    n_simulations=search.n_evaluations, config=config)
