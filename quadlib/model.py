@@ -321,3 +321,13 @@ def hover_state(position=(0.0, 0.0, 0.0), yaw: float = 0.0) -> np.ndarray:
 def hover_input(params: QuadParams = QuadParams()) -> np.ndarray:
     """Input holding hover: T = m g, zero moments."""
     return np.array([params.hover_thrust, 0.0, 0.0, 0.0])
+
+
+def linearize(x, u, params: QuadParams = QuadParams()) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time Jacobians A = dF/dX and B = dF/dU of (3.30) at (x, u), by CasADi AD."""
+    xs = ca.SX.sym("x", N_STATES)
+    us = ca.SX.sym("u", N_INPUTS)
+    F = casadi_dynamics(params)(xs, us)
+    jac = ca.Function("jac_F", [xs, us], [ca.jacobian(F, xs), ca.jacobian(F, us)])
+    A, B = jac(finite_array("x", x, (N_STATES,)), finite_array("u", u, (N_INPUTS,)))
+    return np.asarray(A), np.asarray(B)

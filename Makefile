@@ -1,0 +1,38 @@
+# quadlib: two commands on a fresh machine — `make reproduce` and `make test` (both set up .venv themselves).
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export MPLBACKEND := Agg
+export OMP_NUM_THREADS ?= 1
+export OPENBLAS_NUM_THREADS ?= 1
+
+.PHONY: reproduce test smoke lab bench venv clean-reports
+
+$(STAMP): requirements.txt pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (quadlib needs Python 3.11)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip==26.3
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+reproduce: $(STAMP)  ## execute every notebook (full mode): figures/, results/, reports/*.html
+	$(PY) -m quadlib reproduce
+
+test: $(STAMP)  ## the whole test suite, notebook smoke tests included
+	$(PY) -m pytest
+
+smoke: $(STAMP)  ## every notebook in quick mode (outputs under reports/quick/)
+	$(PY) -m quadlib reproduce --quick
+
+bench: $(STAMP)  ## NMPC backends and GA speed (results/bench.json)
+	$(PY) -m quadlib bench
+
+lab: $(STAMP)  ## JupyterLab on the notebooks
+	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
+
+clean-reports:
+	rm -rf reports

@@ -1,0 +1,5 @@
+import sys
+
+from quadlib.cli import main
+
+sys.exit(main())

@@ -1,0 +1,69 @@
+"""The one place that lists what the thesis leaves unspecified or prints inconsistently, and our choice.
+
+Each entry reads the value from the code that uses it (so the list cannot drift from the implementation);
+the report notebook and the README render :func:`choices_markdown`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from quadlib.ga import GAConfig
+from quadlib.model import PLANT_MAX_STEP
+from quadlib.params import InputLimits, QuadParams
+from quadlib.reference import YawSquareWave
+
+
+@dataclass(frozen=True)
+class Choice:
+    quantity: str
+    thesis: str
+    ours: str
+    why: str
+
+
+#: Simulation length of the chapter-4 and chapter-5 runs [s] (the thesis never states it).
+T_FINAL_DEFAULT = 60.0
+#: Cascade-PD control period [s] (the thesis's PD is a continuous Simulink design).
+PD_DT = 0.01
+
+
+def all_choices() -> list[Choice]:
+    yaw, ga, lim, par = YawSquareWave(), GAConfig(), InputLimits(), QuadParams()
+    out = [
+        Choice("Simulation length", "not stated",
+               f"{T_FINAL_DEFAULT:g} s", "about one turn of the helix (2 pi / 0.1 = 62.8 s); a notebook parameter"),
+        Choice("Yaw square signal", "'a square signal', no amplitude or period",
+               f"{yaw.high:g} rad for the first half of each {yaw.period:g} s period, {yaw.low:g} rad for the second",
+               "a step at t = 0 gives T_r(5%) and overshoot a clear meaning; `YawSquareWave` parameters"),
+        Choice("GA weights w1, w2", "w1 + w2 = 1, values not given",
+               f"w1 = {ga.w1:g}, w2 = {ga.w2:g}", "tracking accuracy first, control energy second"),
+        Choice("Thrust ISC term of (4.17)", "integral of u1^2",
+               "integral of (u1 - m g)^2", "m g is a constant no gain can change; it would dominate J_G"),
+        Choice("GA search box", "not stated",
+               "kP_xy, kD_xy in [0.01, 2]; kP in [0.1, 20], kD in [0.1, 5] for z, attitude, yaw",
+               "contains Table 4.3 and keeps every candidate's discrete loop stable"),
+        Choice("Thrust bound", "|u1| <= 2.1 N (Table 4.3)",
+               f"{lim.thrust_min:g} <= u1 <= {lim.thrust_max:g} N", "a rotor cannot push downwards"),
+        Choice("Roll-reference sign of (4.4)", "phi_ref = kPy e_y + kDy de_y",
+               "phi_ref = -(kPy e_y + kDy de_y)",
+               "with (3.10) a positive roll accelerates towards -y; as printed the loop is unstable"),
+        Choice("Inverse mixer (3.22)", "yaw column printed as +-1/(4 k_T)",
+               "+-1/(4 k_tau)", "the exact inverse of (3.21); tested"),
+        Choice("Mixer constants", "l, k_T, k_tau not given",
+               f"l = {par.arm_length:g} m, k_T = {par.k_thrust:g} N s^2, k_tau = {par.k_torque:g} N m s^2",
+               "only used to show rotor speeds; the model's inputs are thrust and moments"),
+        Choice("PD control period", "continuous (Simulink)", f"{PD_DT:g} s",
+               "fast against the attitude loop (poles near -9 rad/s)"),
+        Choice("Plant integration", "one explicit Euler step per sample (4.47)/(4.65)",
+               f"RK4, sub-steps of at most {PLANT_MAX_STEP * 1e3:g} ms",
+               "the simulated truth should not be a discretisation artefact; Euler stays in the predictors"),
+        Choice("Initial state X0", "printed with 10 entries", "x = y = 0.3 m, all else 0 (12 entries)",
+               "the reading stated in section 4.5"),
+    ]
+    return out
+
+
+def choices_markdown() -> str:
+    rows = ["| Quantity | Thesis | Ours | Why |", "|---|---|---|---|"]
+    rows += [f"| {c.quantity} | {c.thesis} | {c.ours} | {c.why} |" for c in all_choices()]
+    return "\n".join(rows)

@@ -1,0 +1,79 @@
+"""Writing and reading result tables: JSON for machines, Markdown for people, never half-written."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from quadlib.paths import THESIS_REPORTED
+
+#: Significant digits kept in result JSON (deterministic text, no spurious last-bit noise).
+SIGNIFICANT_DIGITS = 10
+
+
+def _round(obj: Any) -> Any:
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+        return float(f"{obj:.{SIGNIFICANT_DIGITS}g}")
+    if isinstance(obj, dict):
+        return {str(k): _round(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_round(v) for v in obj]
+    if hasattr(obj, "item") and callable(obj.item):  # numpy scalar
+        return _round(obj.item())
+    return obj
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_json(results_dir: str | Path, name: str, data: Any) -> Path:
+    """Write ``results_dir/name.json`` (sorted keys, rounded floats, no timestamps)."""
+    text = json.dumps(_round(data), indent=2, sort_keys=True) + "\n"
+    return atomic_write_text(Path(results_dir) / f"{name}.json", text)
+
+
+def read_json(results_dir: str | Path, name: str) -> Any:
+    return json.loads((Path(results_dir) / f"{name}.json").read_text(encoding="utf-8"))
+
+
+def write_markdown(results_dir: str | Path, name: str, text: str) -> Path:
+    return atomic_write_text(Path(results_dir) / f"{name}.md", text.rstrip() + "\n")
+
+
+def thesis_reported() -> dict:
+    """The thesis's printed values (copy of shared/thesis/reported.json shipped with the package)."""
+    return json.loads(THESIS_REPORTED.read_text(encoding="utf-8"))
+
+
+def fmt(value: Any, digits: int = 4) -> str:
+    """Format a table cell: numbers to ``digits`` decimals, None as the thesis's '/'."""
+    if value is None:
+        return "/"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, float) and math.isinf(value):
+        return "never"
+    return f"{value:.{digits}f}"
+
+
+def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(fmt(c).replace("|", "\\|") for c in row) + " |" for row in rows]
+    return "\n".join(lines)

@@ -1,0 +1,66 @@
+"""Notebook smoke tests: every numbered notebook runs in quick mode and writes what it promises."""
+import json
+
+import pytest
+
+from quadlib.pipeline import available_notebooks, check_parameters, execute_notebook, reproduce, to_html
+from quadlib.paths import NOTEBOOKS_DIR
+
+NOTEBOOKS = available_notebooks()
+
+
+def test_notebooks_are_committed_clean():
+    import nbformat
+    assert len(NOTEBOOKS) >= 2
+    for spec in NOTEBOOKS:
+        nb = nbformat.read(str(NOTEBOOKS_DIR / f"{spec.name}.ipynb"), as_version=4)
+        code = [c for c in nb.cells if c.cell_type == "code"]
+        assert "parameters" in code[0].metadata.get("tags", []), spec.name
+        for name in ("QUICK", "SEED", "T_FINAL", "OUTPUT_ROOT"):
+            assert name in code[0].source, (spec.name, name)
+        assert all(not c.get("outputs") for c in code), f"{spec.name} committed with outputs"
+
+
+@pytest.fixture(scope="session")
+def quick_run(tmp_path_factory):
+    """Execute every notebook once in quick mode into a temporary output root (shared by the tests)."""
+    root = tmp_path_factory.mktemp("quick")
+    index = reproduce(quick=True, output_root=root, reports_dir=root / "reports", verbose=False)
+    return root, index
+
+
+@pytest.mark.notebook
+@pytest.mark.parametrize("spec", NOTEBOOKS, ids=[nb.name for nb in NOTEBOOKS])
+def test_notebook_quick_mode_outputs(quick_run, spec):
+    root, _ = quick_run
+    for fig in spec.figures:
+        path = root / "figures" / fig
+        assert path.exists() and path.stat().st_size > 1000, path
+    for res in spec.results:
+        path = root / "results" / res
+        assert path.exists(), path
+        if res.endswith(".json"):
+            json.loads(path.read_text())
+    html = root / "reports" / f"{spec.name}.html"
+    assert html.exists() and "data:image/png;base64" in html.read_text()
+
+
+@pytest.mark.notebook
+def test_index_links_every_report(quick_run):
+    _, index = quick_run
+    text = index.read_text()
+    for spec in NOTEBOOKS:
+        assert f'href="{spec.name}.html"' in text
+
+
+def test_unknown_notebook_parameter_is_an_error():
+    with pytest.raises(ValueError, match="unknown parameter"):
+        check_parameters(NOTEBOOKS_DIR / f"{NOTEBOOKS[0].name}.ipynb", {"QUIKC": True})
+
+
+def test_failing_cell_names_notebook_and_cell(tmp_path):
+    from quadlib.pipeline import NotebookExecutionError
+    with pytest.raises(NotebookExecutionError, match=r"notebook 01_quadrotor_model: cell \d+"):
+        # a negative T_FINAL is rejected by the notebook's setup cell
+        execute_notebook("01_quadrotor_model", {"QUICK": True, "T_FINAL": -1.0, "OUTPUT_ROOT": str(tmp_path)},
+                         tmp_path, timeout=120)
