@@ -23,7 +23,7 @@ class Choice:
 
 #: Simulation length of the chapter-4 and chapter-5 runs [s] (the thesis never states it).
 T_FINAL_DEFAULT = 60.0
-#: Cascade-PD control period [s] (the thesis's PD is a continuous Simulink design).
+#: Cascade-PD control period [s] (the thesis does not state it).
 PD_DT = 0.01
 
 
@@ -52,7 +52,7 @@ def all_choices() -> list[Choice]:
         Choice("Mixer constants", "l, k_T, k_tau not given",
                f"l = {par.arm_length:g} m, k_T = {par.k_thrust:g} N s^2, k_tau = {par.k_torque:g} N m s^2",
                "only used to show rotor speeds; the model's inputs are thrust and moments"),
-        Choice("PD control period", "continuous (Simulink)", f"{PD_DT:g} s",
+        Choice("PD control period", "not stated", f"{PD_DT:g} s",
                "fast against the attitude loop (poles near -9 rad/s)"),
         Choice("Plant integration", "one explicit Euler step per sample (4.47)/(4.65)",
                f"RK4, sub-steps of at most {PLANT_MAX_STEP * 1e3:g} ms",
@@ -65,5 +65,8 @@ def all_choices() -> list[Choice]:
 
 def choices_markdown() -> str:
     rows = ["| Quantity | Thesis | Ours | Why |", "|---|---|---|---|"]
-    rows += [f"| {c.quantity} | {c.thesis} | {c.ours} | {c.why} |" for c in all_choices()]
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")
+
+    rows += [f"| {cell(c.quantity)} | {cell(c.thesis)} | {cell(c.ours)} | {cell(c.why)} |" for c in all_choices()]
     return "\n".join(rows)

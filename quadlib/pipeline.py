@@ -33,10 +33,10 @@ def _figs(*numbers: str) -> tuple[str, ...]:
 NOTEBOOKS = (
     NotebookSpec("01_quadrotor_model", "Model (3.30), frames, hover equilibrium, open-loop checks, "
                                        "controllability/observability at hover.",
-                 _figs("nb01_open_loop"), ("model_checks.json",)),
+                 _figs("nb01_open_loop"), ("model_checks.json", "table_4_2_model.json")),
     NotebookSpec("02_ga_pd", "Cascade PD tuned by the genetic algorithm: Table 4.3 and Figures 4.6-4.9.",
                  _figs("4.6", "4.7", "4.8", "4.9", "nb02_ga_history"),
-                 ("table_4_3_leader_pd.json", "table_4_3_leader_pd.md")),
+                 ("table_4_3_leader_pd.json", "table_4_3_leader_pd.md", "chapter_4_scenario.json")),
     NotebookSpec("03_nmpc", "Multiple-shooting NMPC with CasADi: Table 4.4 settings, Figures 4.15-4.18, "
                             "solve-time statistics, solver backends."),
     NotebookSpec("04_ekf", "EKF-based PD and NMPC: Figures 4.10-4.14 and 4.19-4.23, Tables 4.5 and 4.6."),
