@@ -1,0 +1,18 @@
+import re
+
+from quadlib.choices import choices_markdown
+from quadlib.paths import REPO_ROOT
+
+
+def test_readme_choices_table_matches_the_code():
+    text = (REPO_ROOT / "README.md").read_text()
+    block = re.search(r"<!-- choices:start -->\n(.*?)\n<!-- choices:end -->", text, re.S)
+    assert block, "README has no choices block"
+    assert block.group(1).strip() == choices_markdown().strip(), (
+        "README's choices table is out of date; paste quadlib.choices.choices_markdown() into it")
+
+
+def test_readme_states_the_two_commands_first():
+    text = (REPO_ROOT / "README.md").read_text()
+    first_code = re.search(r"```bash\n(.*?)```", text, re.S).group(1)
+    assert "make reproduce" in first_code and "make test" in first_code
