@@ -1,0 +1,310 @@
+"""Performance metrics of the thesis's result tables (4.5, 4.6, 5.3, 5.4), defined precisely.
+
+The thesis prints three columns, "Error (%)", "T_r(5%) (s)" and "Overshoot (%)", without defining any of
+them (nor the simulation length).  Our definitions, used everywhere in the project:
+
+Error (%) -- :func:`error_pct`
+    Steady-state relative tracking error: the RMS of the tracking error over the final ``window`` seconds
+    of the run, relative to the largest magnitude of the reference over the whole run::
+
+        Error = 100 * sqrt( mean_{t in [t_end - window, t_end]} (y(t) - y_ref(t))^2 ) / max_t |y_ref(t)|
+
+    Alternatives considered: the RMS over the whole run (dominated by the initial transient, which T_r
+    already measures, and by the yaw steps); the IAE / ISE of the GA cost (4.15) (not a percentage);
+    normalising by the reference's RMS or range (undefined for a constant reference and, for z = 0.1 t,
+    no better motivated); the maximum error in the window (sensitive to one noisy sample).  Note that for
+    z the normaliser max|z_ref| = 0.1 t_f grows with the run length, so Error(%) of z depends on it.
+
+T_r(5%) -- :func:`settling_time`
+    Settling time of the tracking error: the time after which |e(t)| stays below 5 % of its peak |e| over
+    [t_0, t_end], as a step-response settling time applied to the error::
+
+        T_r = t_{k*+1} - t_0,   k* = max{ k : |e(t_k)| >= 0.05 * max_j |e(t_j)| }
+
+    (sample convention of ``control.step_info``; ``inf`` if the last sample is still outside the band;
+    0 if e is identically 0).  For a step of y from y_0 to y_f, e = y_f - y peaks at |y_f - y_0| at t_0
+    (unless it overshoots by more than 100 %), so T_r equals the classical 5 % settling time.  For the
+    yaw square wave it is computed on the first step only, [t_0, first switch).
+
+Overshoot (%) -- :func:`overshoot_pct`
+    Percentage overshoot of a step response from y_0 to the level y_f::
+
+        OS = 100 * max(0, max_t (y(t) - y_0) / (y_f - y_0) - 1)
+
+    computed with ``control.step_info`` on ``y - y_0`` with ``yfinal = y_f - y_0``.  Only the yaw has a
+    step reference, so only psi gets an overshoot (``None`` for x, y, z: the thesis's "/").
+
+This module knows nothing of CasADi or of the controllers: it works on arrays and on anything shaped like
+:class:`quadlib.sim.Result` (``t``, ``x``, ``x_ref``, and ``x_hat``, ``P_diag`` for estimation metrics).
+"""
+from __future__ import annotations
+
+import math
+from typing import Iterable, Sequence
+
+import control
+import numpy as np
+
+from quadlib._validate import finite_scalar, positive
+from quadlib.model import N_STATES, STATE_NAMES, State
+
+#: Threshold of T_r(5%): the error band is 5 % of the peak error.
+SETTLING_THRESHOLD = 0.05
+#: Default length of the Error(%) window [s] (clipped to half the run, see :func:`tracking_table`).
+DEFAULT_WINDOW_S = 10.0
+#: States whose errors are angles, wrapped to (-pi, pi] before any metric.
+ANGLE_STATES = (State.PHI, State.THETA, State.PSI)
+#: Relative tolerance on time comparisons [-] (sample times are k * dt in floating point).
+_T_EPS = 1e-9
+
+
+def wrap_to_pi(a):
+    """Wrap angle(s) ``a`` [rad] to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
+# --- validation -----------------------------------------------------------------------------------------
+
+def _time_vector(t) -> np.ndarray:
+    try:
+        t = np.asarray(t, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"t must be a numeric 1-D array, got {t!r}") from exc
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t must be a 1-D array of at least 2 sample times [s], got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t must be finite (found NaN/inf)")
+    if not np.all(np.diff(t) > 0):
+        raise ValueError("t must be strictly increasing")
+    return t
+
+
+def _signal(name: str, y, t: np.ndarray) -> np.ndarray:
+    try:
+        y = np.asarray(y, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric 1-D array, got {y!r}") from exc
+    if y.shape != t.shape:
+        raise ValueError(f"{name} must have the same length as t ({t.size}), got shape {y.shape}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError(f"{name} must be finite (found NaN/inf at index {int(np.argmax(~np.isfinite(y)))})")
+    return y
+
+
+def _t_end(t: np.ndarray, t_end) -> float:
+    if t_end is None:
+        return float(t[-1])
+    te = finite_scalar("t_end", t_end)
+    if te < t[0] + _T_EPS * max(1.0, abs(t[0])) or te > t[-1] * (1 + _T_EPS) + _T_EPS:
+        raise ValueError(f"t_end must lie in (t[0], t[-1]] = ({t[0]}, {t[-1]}], got {t_end!r}")
+    return te
+
+
+# --- the three table columns ----------------------------------------------------------------------------
+
+def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: bool = False) -> float:
+    """Error (%): 100 * RMS(y - y_ref) over [t_end - window, t_end] / max over the run of |y_ref|.
+
+    Parameters
+    ----------
+    t : sample times (K,) [s], strictly increasing
+    y, y_ref : signal and its reference (K,), same unit
+    window : length of the final averaging window [s], 0 < window <= t_end - t[0]
+    t_end : end of the window [s] (default: the last sample)
+    angular : wrap the error to (-pi, pi] (for angles in rad)
+
+    Returns the error in percent of max|y_ref|.  Raises ``ValueError`` on bad input or if y_ref is
+    identically 0 (the relative error is then undefined).
+    """
+    t = _time_vector(t)
+    y = _signal("y", y, t)
+    y_ref = _signal("y_ref", y_ref, t)
+    window = positive("window", window)
+    te = _t_end(t, t_end)
+    tol = _T_EPS * max(1.0, abs(te))
+    if window > te - t[0] + tol:
+        raise ValueError(f"window={window} s is longer than the available span [{t[0]}, {te}] s")
+    mask = (t >= te - window - tol) & (t <= te + tol)
+    e = y - y_ref
+    if angular:
+        e = wrap_to_pi(e)
+    scale = float(np.max(np.abs(y_ref)))
+    if scale == 0.0:
+        raise ValueError("y_ref is identically zero: the relative error of error_pct is undefined")
+    return float(100.0 * np.sqrt(np.mean(e[mask] ** 2)) / scale)
+
+
+def settling_time(t, e, threshold: float = SETTLING_THRESHOLD, t_end: float | None = None) -> float:
+    """T_r(threshold): time [s] from t[0] after which |e| stays below ``threshold`` x its peak on [t0, t_end].
+
+    ``e`` is the tracking error (K,) (any unit).  Sample convention of ``control.step_info``: the result is
+    the time of the first sample after the last one with |e| >= threshold * peak.  Returns ``inf`` if the
+    sample at ``t_end`` is still outside the band and 0.0 if e is identically zero.
+    """
+    t = _time_vector(t)
+    e = _signal("e", e, t)
+    threshold = positive("threshold", threshold)
+    if threshold >= 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+    te = _t_end(t, t_end)
+    keep = t <= te + _T_EPS * max(1.0, abs(te))
+    t, a = t[keep], np.abs(e[keep])
+    peak = float(a.max())
+    if peak == 0.0:
+        return 0.0
+    last_outside = int(np.flatnonzero(a >= threshold * peak)[-1])
+    if last_outside == a.size - 1:
+        return math.inf
+    return float(t[last_outside + 1] - t[0])
+
+
+def overshoot_pct(t, y, y_ref_level: float, y0: float, t_end: float | None = None) -> float:
+    """Overshoot (%) of the step response y from ``y0`` to ``y_ref_level`` over [t[0], t_end].
+
+    ``100 * max(0, max (y - y0) / (y_ref_level - y0) - 1)``, computed by ``control.step_info`` (python-control)
+    on ``y - y0`` with ``yfinal = y_ref_level - y0``.  A response that never passes the level has 0 %
+    overshoot.  Raises ``ValueError`` if the step is zero.
+    """
+    t = _time_vector(t)
+    y = _signal("y", y, t)
+    level = finite_scalar("y_ref_level", y_ref_level)
+    y0 = finite_scalar("y0", y0)
+    step = level - y0
+    if step == 0.0:
+        raise ValueError("y_ref_level equals y0: there is no step, the overshoot is undefined")
+    te = _t_end(t, t_end)
+    keep = t <= te + _T_EPS * max(1.0, abs(te))
+    t, y = t[keep], y[keep]
+    if np.max((y - y0) / step) <= 1.0:
+        return 0.0  # never passes the level (step_info's rise-time search needs the 90 % crossing)
+    info = control.step_info(y - y0, T=t, yfinal=step, SettlingTimeThreshold=SETTLING_THRESHOLD)
+    return float(info["Overshoot"])
+
+
+# --- tables from a closed-loop Result ----------------------------------------------------------------------
+
+def _state_index(name) -> State:
+    if isinstance(name, State):
+        return name
+    if isinstance(name, (int, np.integer)) and not isinstance(name, bool) and 0 <= int(name) < N_STATES:
+        return State(int(name))
+    if isinstance(name, str) and name in STATE_NAMES:
+        return State(STATE_NAMES.index(name))
+    raise ValueError(f"unknown state/axis {name!r}; expected one of {STATE_NAMES}")
+
+
+def _result_arrays(result, need_estimate: bool = False):
+    t = _time_vector(getattr(result, "t", None))
+    x = np.asarray(result.x, dtype=float)
+    if x.shape != (t.size, N_STATES):
+        raise ValueError(f"result.x must have shape (len(t), 12) = ({t.size}, 12) (unbatched run), got {x.shape}")
+    if not need_estimate:
+        x_ref = np.asarray(result.x_ref, dtype=float)
+        if x_ref.shape != x.shape:
+            raise ValueError(f"result.x_ref must have shape {x.shape}, got {x_ref.shape}")
+        return t, x, x_ref
+    if getattr(result, "x_hat", None) is None or getattr(result, "P_diag", None) is None:
+        raise ValueError("result has no estimate (x_hat, P_diag): run it with an estimator")
+    x_hat = np.asarray(result.x_hat, dtype=float)
+    P_diag = np.asarray(result.P_diag, dtype=float)
+    if x_hat.shape != x.shape or P_diag.shape != x.shape:
+        raise ValueError(f"result.x_hat and result.P_diag must have shape {x.shape}")
+    return t, x, x_hat, P_diag
+
+
+def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window: float | None = None,
+                   yaw_switch_times: Iterable[float] | None = None,
+                   threshold: float = SETTLING_THRESHOLD) -> dict[str, dict[str, float | None]]:
+    """Error (%), T_r(5%) [s] and Overshoot (%) per axis, structured like reported.json's tables.
+
+    Returns ``{axis: {"error_pct": float, "tr5_s": float, "overshoot_pct": float | None}}``.
+
+    * x, y, z (and any other non-yaw state): Error over the final ``window`` seconds of the run, T_r over
+      the whole run, overshoot ``None``.
+    * psi with ``yaw_switch_times`` (e.g. ``reference.yaw.switch_times(t_final)``): all three metrics on the
+      first yaw step, the samples with t < first switch: T_r and overshoot over it (step from the initial
+      yaw to the first reference level), Error over its final ``min(window, half the step)`` seconds (the
+      yaw's steady state; a window containing a later switch would measure the next step's transient).
+    * psi without switch times: like the other axes, plus the overshoot if the reference is constant and
+      differs from the initial yaw (else ``None``).
+
+    ``window`` [s] defaults to ``min(DEFAULT_WINDOW_S, half the run)``.  Angle errors are wrapped.
+    """
+    t, x, x_ref = _result_arrays(result)
+    duration = float(t[-1] - t[0])
+    window = min(DEFAULT_WINDOW_S, 0.5 * duration) if window is None else positive("window", window)
+    switches = np.sort(np.asarray(list(yaw_switch_times), dtype=float)) if yaw_switch_times is not None else np.zeros(0)
+    if switches.size and not np.all(np.isfinite(switches)):
+        raise ValueError("yaw_switch_times must be finite")
+    switches = switches[(switches > t[0] + _T_EPS) & (switches <= t[-1] + _T_EPS)]
+    table: dict[str, dict[str, float | None]] = {}
+    for axis in axes:
+        i = _state_index(axis)
+        name = STATE_NAMES[i]
+        angular = i in ANGLE_STATES
+        y, y_ref = x[:, i], x_ref[:, i]
+        e = y_ref - y
+        if angular:
+            e = wrap_to_pi(e)
+        overshoot: float | None = None
+        if i == State.PSI and switches.size:
+            seg = t < switches[0] - _T_EPS * max(1.0, switches[0])
+            ts, ys, yrs, es = t[seg], y[seg], y_ref[seg], e[seg]
+            if ts.size < 2:
+                raise ValueError(f"the first yaw step [t0, {switches[0]}) holds fewer than 2 samples")
+            w = min(window, 0.5 * float(ts[-1] - ts[0]))
+            err = error_pct(ts, ys, yrs, w, angular=True)
+            tr = settling_time(ts, es, threshold)
+            if np.ptp(yrs) == 0.0 and yrs[0] != ys[0]:
+                overshoot = overshoot_pct(ts, ys, float(yrs[0]), float(ys[0]))
+        else:
+            err = error_pct(t, y, y_ref, window, angular=angular)
+            tr = settling_time(t, e, threshold)
+            if i == State.PSI and np.ptp(y_ref) == 0.0 and y_ref[0] != y[0]:
+                overshoot = overshoot_pct(t, y, float(y_ref[0]), float(y[0]))
+        table[name] = {"error_pct": err, "tr5_s": tr, "overshoot_pct": overshoot}
+    return table
+
+
+# --- estimation quality --------------------------------------------------------------------------------------
+
+def _estimation_error(result, t_start: float | None):
+    t, x, x_hat, P_diag = _result_arrays(result, need_estimate=True)
+    err = x_hat - x
+    for i in ANGLE_STATES:
+        err[:, i] = wrap_to_pi(err[:, i])
+    keep = np.ones(t.size, bool) if t_start is None else t >= finite_scalar("t_start", t_start) - _T_EPS
+    if not keep.any():
+        raise ValueError(f"t_start={t_start} leaves no samples")
+    if not np.all(np.isfinite(err[keep])) or not np.all(np.isfinite(P_diag[keep])):
+        raise ValueError("result.x_hat / result.P_diag contain NaN/inf")
+    return err[keep], P_diag[keep]
+
+
+def estimation_rms(result, t_start: float | None = None) -> dict[str, float]:
+    """RMS of the estimation error x_hat - x per state (angle errors wrapped), from ``t_start`` [s] on.
+
+    Returns ``{state name: RMS}`` in the state's unit (m, m/s, rad, rad/s).
+    """
+    err, _ = _estimation_error(result, t_start)
+    rms = np.sqrt(np.mean(err ** 2, axis=0))
+    return {STATE_NAMES[i]: float(rms[i]) for i in State}
+
+
+def fraction_within_3sigma(result, states: Sequence = (State.X, State.Y, State.Z), n_sigma: float = 3.0,
+                           t_start: float | None = None) -> dict[str, float]:
+    """Fraction of samples with |x_hat_i - x_i| <= n_sigma * sqrt(P_ii) per requested state.
+
+    For a consistent filter with Gaussian errors the 3-sigma fraction is about 0.997; far lower values mean
+    the filter is over-confident (P too small), values of exactly 1 with tiny errors mean it is very
+    conservative.  ``states``: :class:`State` members or names.
+    """
+    n_sigma = positive("n_sigma", n_sigma)
+    err, P_diag = _estimation_error(result, t_start)
+    if np.any(P_diag < 0):
+        raise ValueError("result.P_diag has negative variances")
+    out = {}
+    for s in states:
+        i = _state_index(s)
+        out[STATE_NAMES[i]] = float(np.mean(np.abs(err[:, i]) <= n_sigma * np.sqrt(P_diag[:, i])))
+    return out
