@@ -59,8 +59,9 @@ _T_EPS = 1e-9
 
 
 def wrap_to_pi(a):
-    """Wrap angle(s) ``a`` [rad] to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+    """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit)."""
+    a = np.asarray(a, dtype=float)
+    return np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
 
 
 # --- validation -----------------------------------------------------------------------------------------
