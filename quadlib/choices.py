@@ -7,8 +7,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from quadlib.ga import GAConfig
+from quadlib.metrics import DEFAULT_WINDOW_S, SETTLING_THRESHOLD
 from quadlib.model import PLANT_MAX_STEP
+from quadlib.noise import NoiseModel
 from quadlib.params import InputLimits, QuadParams
 from quadlib.reference import YawSquareWave
 
@@ -28,7 +32,7 @@ PD_DT = 0.01
 
 
 def all_choices() -> list[Choice]:
-    yaw, ga, lim, par = YawSquareWave(), GAConfig(), InputLimits(), QuadParams()
+    yaw, ga, lim, par, noise = YawSquareWave(), GAConfig(), InputLimits(), QuadParams(), NoiseModel()
     out = [
         Choice("Simulation length", "not stated",
                f"{T_FINAL_DEFAULT:g} s", "about one turn of the helix (2 pi / 0.1 = 62.8 s); a notebook parameter"),
@@ -59,6 +63,29 @@ def all_choices() -> list[Choice]:
                "the simulated truth should not be a discretisation artefact; Euler stays in the predictors"),
         Choice("Initial state X0", "printed with 10 entries", "x = y = 0.3 m, all else 0 (12 entries)",
                "the reading stated in section 4.5"),
+        Choice("Injected measurement noise", "'additive white Gaussian noise', levels not given (only the "
+               "filter's R_v of (4.79))",
+               f"GPS sigma {noise.gps_sigma_xy:g} m (x, y), {noise.gps_sigma_z:g} m (z); AHRS "
+               f"{np.rad2deg(noise.ahrs_sigma_roll_pitch):g} deg (roll, pitch), "
+               f"{np.rad2deg(noise.ahrs_sigma_yaw):g} deg (yaw)",
+               "RTK-grade GPS: with metre-class GPS the thesis's filter (4.79) + PD loses the vehicle "
+               "(the thrust has 0.14 N of headroom); `quadlib.noise`"),
+        Choice("Injected process noise", "not given (wind neglected)",
+               f"random accelerations {noise.accel_sigma:g} m s^-1.5, angular accelerations "
+               f"{noise.ang_accel_sigma:g} rad s^-1.5",
+               "small unmodelled effects only, as the thesis neglects wind"),
+        Choice("EKF transition matrix", "A = dF/dX (continuous) in (4.70)", "Phi = I + T dF/dX (AD of (4.65))",
+               "the discrete covariance propagation needs the discrete Jacobian"),
+        Choice("EKF Jacobian (4.77)", "hand-written, omits the translational terms and mixes rows",
+               "CasADi automatic differentiation", "notebook 04 shows the differences numerically"),
+        Choice("Error (%)", "not defined",
+               f"100 RMS(e) over the last {DEFAULT_WINDOW_S:g} s / max |reference|",
+               "steady-state relative tracking accuracy; the transient is measured by T_r; `quadlib.metrics`"),
+        Choice("T_r(5%)", "not defined",
+               f"time after which |e| stays below {SETTLING_THRESHOLD:.0%} of its peak (yaw: first step)",
+               "the classical 5 % settling time applied to the tracking error"),
+        Choice("Overshoot (%)", "not defined", "step overshoot of psi on the first yaw step (python-control)",
+               "only the yaw reference has steps; '/' for x, y, z as in the thesis"),
     ]
     return out
 

@@ -110,7 +110,8 @@ class Claim:
 
 
 def _metric(ours: dict, key: str, controller: str, axis: str, metric: str):
-    return ours.get(key, {}).get(controller, {}).get(axis, {}).get(metric)
+    value = ours.get(key, {}).get(controller, {}).get(axis, {}).get(metric)
+    return math.inf if value == "inf" else value  # results JSON stores infinity as "inf"
 
 
 def _cmp_claim(ours, claim, source, key, metric, better, worse, axes=("x", "y", "z"), analysis=""):
