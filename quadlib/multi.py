@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from quadlib._validate import finite_array, positive
+from quadlib._validate import finite_array, non_negative, positive
 from quadlib.follower import FollowerPD, FollowerPDGains
 from quadlib.formation import (FormationGeometry, desired_position, follower_reference_horizon,
                                formation_error, naive_leader_prediction, relative_position)
@@ -113,8 +113,14 @@ class FormationScenario:
     estimator : run one EKF per agent and feed every controller and the formation controller with estimates
     noise : true noise (``quadlib.noise.NoiseModel``); required when ``estimator``; ``None`` = no noise
     ekf : ``quadlib.ekf.EKFSettings`` (same for all agents, ``dt`` must equal ``dt``); ``None`` -> thesis (4.79)
-    nmpc : ``quadlib.nmpc.NMPCSettings`` (same for all NMPC agents, ``dt`` must equal ``dt``); ``None`` -> its
-        defaults at ``dt``
+    nmpc : ``quadlib.nmpc.NMPCSettings`` of an NMPC leader (``dt`` must equal ``dt``); ``None`` -> Table 4.4
+        (the module's defaults) at ``dt``
+    follower_nmpc : ``NMPCSettings`` of NMPC followers; ``None`` -> ``nmpc`` with Q = I (Table 5.2 prints 11
+        ones for 12 states; we read the missing entry as 1 too, so the yaw-rate reference r = psi'^ref of
+        the formation controller is tracked).  In ``'prediction'`` mode its horizon must not exceed the
+        leader's (the first N_F + 1 rows of P_{L,X}(k) are used)
+    follower_pd_rate, follower_feedforward_tau : ``reference_rate`` and ``feedforward_tau`` [s] of the
+        follower PD (see :class:`quadlib.follower.FollowerPD`)
     leader_gains : cascade PD gains of a PD leader (Table 4.3)
     follower_gains : velocity PD gains of PD followers (Table 5.1)
     limits : input saturations (Tables 4.3 / 5.1)
@@ -133,6 +139,9 @@ class FormationScenario:
     noise: Any = None
     ekf: Any = None
     nmpc: Any = None
+    follower_nmpc: Any = None
+    follower_pd_rate: str = "model"
+    follower_feedforward_tau: float = 0.1
     leader_gains: PDGains = field(default_factory=PDGains.thesis_table_4_3)
     follower_gains: FollowerPDGains = field(default_factory=FollowerPDGains.thesis_table_5_1)
     limits: InputLimits = field(default_factory=InputLimits)
@@ -204,14 +213,29 @@ class FormationScenario:
                 raise ValueError(f"FormationScenario.ekf must be an EKFSettings, got {type(self.ekf).__name__}")
             if abs(self.ekf.dt - dt) > 1e-12:
                 raise ValueError(f"FormationScenario.ekf.dt={self.ekf.dt} must equal the control period dt={dt}")
+        from quadlib.follower import REFERENCE_RATES
+        if self.follower_pd_rate not in REFERENCE_RATES:
+            raise ValueError(f"FormationScenario.follower_pd_rate must be one of {REFERENCE_RATES}, "
+                             f"got {self.follower_pd_rate!r}")
+        non_negative("FormationScenario.follower_feedforward_tau", self.follower_feedforward_tau)
         if any(a.controller == "nmpc" for a in self.agents):
+            from dataclasses import replace
             from quadlib.nmpc import NMPCSettings
             if self.nmpc is None:
                 object.__setattr__(self, "nmpc", NMPCSettings(dt=dt))
-            elif not isinstance(self.nmpc, NMPCSettings):
-                raise ValueError(f"FormationScenario.nmpc must be an NMPCSettings, got {type(self.nmpc).__name__}")
-            if abs(self.nmpc.dt - dt) > 1e-12:
-                raise ValueError(f"FormationScenario.nmpc.dt={self.nmpc.dt} must equal the control period dt={dt}")
+            if self.follower_nmpc is None:
+                object.__setattr__(self, "follower_nmpc", replace(self.nmpc, Q=(1.0,) * N_STATES))
+            for name in ("nmpc", "follower_nmpc"):
+                value = getattr(self, name)
+                if not isinstance(value, NMPCSettings):
+                    raise ValueError(f"FormationScenario.{name} must be an NMPCSettings, got {type(value).__name__}")
+                if abs(value.dt - dt) > 1e-12:
+                    raise ValueError(f"FormationScenario.{name}.dt={value.dt} must equal the control period dt={dt}")
+            if (nmpc_followers and self.follower_reference == "prediction"
+                    and self.follower_nmpc.horizon > self.nmpc.horizon):
+                raise ValueError(f"FormationScenario.follower_nmpc.horizon={self.follower_nmpc.horizon} exceeds the "
+                                 f"leader's horizon {self.nmpc.horizon}: the leader's prediction P_L,X(k) is too "
+                                 f"short for the 'prediction' reference mode")
 
     @property
     def agents(self) -> tuple:
@@ -267,7 +291,12 @@ class FormationScenario:
             "substeps": plant_substeps(self.dt),
             "follower_reference": self.follower_reference, "estimator": bool(self.estimator),
             "noise": settings(self.noise), "ekf": settings(self.ekf) if self.estimator else None,
-            "nmpc": settings(self.nmpc), "leader_gains": self.leader_gains.as_array().tolist(),
+            "nmpc": settings(self.nmpc) if self.leader.controller == "nmpc" else None,
+            "follower_nmpc": settings(self.follower_nmpc) if any(a.controller == "nmpc" for a in self.followers)
+            else None,
+            "follower_pd_rate": self.follower_pd_rate,
+            "follower_feedforward_tau": float(self.follower_feedforward_tau),
+            "leader_gains": self.leader_gains.as_array().tolist(),
             "follower_gains": self.follower_gains.as_array().tolist(), "limits": asdict(self.limits),
             "reference": repr(self.reference), "seed": int(self.seed),
             "record_horizons": bool(self.record_horizons),
@@ -313,7 +342,8 @@ class FormationResult:
     distances : (K+1, n, n) true 3-D distances between agents [m]
     x_hat, P_diag : (K+1, n, 12) EKF estimates and variances, or ``None``
     z : (K+1, n, 6) measurements, or ``None`` (no noise model)
-    predictions : (K, n, N+1, 12) NMPC predicted states P_{i,X}(k) (NaN for PD agents), or ``None``
+    predictions : (K, n, N+1, 12) NMPC predicted states P_{i,X}(k), N the longest horizon of the run (rows
+        beyond an agent's own horizon, and PD agents, are NaN), or ``None``
     reference_horizons : (K, n, N+1, 12) NMPC reference matrices R_{i,X}(k) (NaN for PD agents), or ``None``
     solve_time [s], solve_iterations, solve_cost : (K, n) NMPC statistics (NaN for PD agents)
     solve_success : (K, n) int8: 1 solved, 0 solver failure, -1 (``NOT_NMPC``) agent without NMPC
@@ -456,7 +486,13 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
 
     # controllers
     uses_nmpc = [a.controller == "nmpc" for a in agents]
-    horizon = int(sc.nmpc.horizon) if any(uses_nmpc) else 0
+    horizons = [0] * n
+    if uses_nmpc[0]:
+        horizons[0] = int(sc.nmpc.horizon)
+    for i in range(1, n):
+        if uses_nmpc[i]:
+            horizons[i] = int(sc.follower_nmpc.horizon)
+    n_max = max(horizons)
     leader_pd = leader_nmpc = None
     if uses_nmpc[0]:
         leader_nmpc = _LeaderNMPC(sc.nmpc, params, lim, sc.reference)
@@ -466,9 +502,10 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     for a in sc.followers:
         if a.controller == "nmpc":
             from quadlib.nmpc import NMPC
-            follower_ctrl.append(NMPC(sc.nmpc, params, lim))
+            follower_ctrl.append(NMPC(sc.follower_nmpc, params, lim))
         else:
-            follower_ctrl.append(FollowerPD(sc.follower_gains, dt, params, lim))
+            follower_ctrl.append(FollowerPD(sc.follower_gains, dt, params, lim, sc.follower_pd_rate,
+                                            sc.follower_feedforward_tau))
 
     # storage
     t = dt * np.arange(n_steps + 1)
@@ -481,8 +518,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     P_diag = np.empty((n_steps + 1, n, N_STATES)) if ekfs else None
     zs = np.full((n_steps + 1, n, N_MEAS), np.nan) if sc.noise is not None else None
     record = sc.record_horizons and any(uses_nmpc)
-    preds = np.full((n_steps, n, horizon + 1, N_STATES), np.nan) if record else None
-    ref_h = np.full((n_steps, n, horizon + 1, N_STATES), np.nan) if record else None
+    preds = np.full((n_steps, n, n_max + 1, N_STATES), np.nan) if record else None
+    ref_h = np.full((n_steps, n, n_max + 1, N_STATES), np.nan) if record else None
     solve_time = np.full((n_steps, n), np.nan)
     solve_iter = np.full((n_steps, n), np.nan)
     solve_cost = np.full((n_steps, n), np.nan)
@@ -517,10 +554,9 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         solve_time[k, i], solve_iter[k, i], solve_cost[k, i] = sol.solve_time, sol.iterations, sol.cost
         solve_ok[k, i] = 1 if sol.success else 0
         bump(agents[i].name, f"nmpc_status_{sol.status}")
-        if not sol.success:
-            bump(agents[i].name, "nmpc_failures")
         if record:
-            preds[k, i], ref_h[k, i] = sol.X, x_ref_h
+            rows = horizons[i] + 1
+            preds[k, i, :rows], ref_h[k, i, :rows] = sol.X, x_ref_h
 
     if leader_pd is not None:
         leader_pd.reset()
@@ -560,8 +596,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
                                                K[j], yaw_offsets[j])
                 u[i] = ctrl(x_fb[i], h.v_body[0], h.states[0, State.Z], h.states[0, State.ZDOT])   # (5.30)-(5.41)
             else:
-                pred = (leader_prediction if sc.follower_reference == "prediction"
-                        else naive_leader_prediction(x_fb[0], horizon))           # (5.60) or naive
+                pred = (leader_prediction[:horizons[i] + 1] if sc.follower_reference == "prediction"
+                        else naive_leader_prediction(x_fb[0], horizons[i]))       # (5.60) or naive
                 h = follower_reference_horizon(pred, x_fb[i], offsets[j], dt, K[j], yaw_offsets[j])  # (5.61)-(5.64)
                 sol = ctrl.solve(x_fb[i], h.states)
                 u[i] = sol.u
@@ -595,6 +631,11 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     if ekfs:
         for i, a in enumerate(agents):
             counters[a.name].update(ekfs[i].counters)
+    if leader_nmpc is not None:
+        counters[agents[0].name].update(leader_nmpc.nmpc.counters)
+    for j, ctrl in enumerate(follower_ctrl):
+        if not isinstance(ctrl, FollowerPD):
+            counters[agents[j + 1].name].update(ctrl.counters)
 
     result = FormationResult(
         t=t, x=xs, u=us, x_ref=x_ref, v_ref=v_ref, formation_error=e_true, relative_position=lam,
