@@ -38,7 +38,8 @@ NOTEBOOKS = (
                  _figs("4.6", "4.7", "4.8", "4.9", "nb02_ga_history"),
                  ("table_4_3_leader_pd.json", "table_4_3_leader_pd.md", "chapter_4_scenario.json")),
     NotebookSpec("03_nmpc", "Multiple-shooting NMPC with CasADi: Table 4.4 settings, Figures 4.15-4.18, "
-                            "solve-time statistics, solver backends."),
+                            "solve-time statistics, solver backends.",
+                 _figs("4.15", "4.16", "4.17", "4.18"), ("table_4_4_leader_nmpc.json", "nmpc_timing.json")),
     NotebookSpec("04_ekf", "EKF-based PD and NMPC: Figures 4.10-4.14 and 4.19-4.23, Tables 4.5 and 4.6."),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "
                                  "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4."),

@@ -12,6 +12,8 @@ from quadlib.paths import THESIS_REPORTED
 
 #: Significant digits kept in result JSON (deterministic text, no spurious last-bit noise).
 SIGNIFICANT_DIGITS = 10
+#: Results files holding wall-clock measurements: the only ones not byte-identical across reruns.
+TIMING_RESULTS = ("nmpc_timing.json", "bench.json")
 
 
 def _round(obj: Any) -> Any:
