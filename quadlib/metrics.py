@@ -215,7 +215,8 @@ def _result_arrays(result, need_estimate: bool = False):
 
 def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window: float | None = None,
                    yaw_switch_times: Iterable[float] | None = None,
-                   threshold: float = SETTLING_THRESHOLD) -> dict[str, dict[str, float | None]]:
+                   threshold: float = SETTLING_THRESHOLD,
+                   preview_s: float = 0.0) -> dict[str, dict[str, float | None]]:
     """Error (%), T_r(5%) [s] and Overshoot (%) per axis, structured like reported.json's tables.
 
     Returns ``{axis: {"error_pct": float, "tr5_s": float, "overshoot_pct": float | None}}``.
@@ -230,6 +231,11 @@ def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window:
       differs from the initial yaw (else ``None``).
 
     ``window`` [s] defaults to ``min(DEFAULT_WINDOW_S, half the run)``.  Angle errors are wrapped.
+
+    ``preview_s`` [s]: how far ahead the controller sees the reference (the NMPC's horizon N T; 0 for the
+    PD).  A controller with preview starts turning towards the NEXT yaw level ``preview_s`` before the
+    switch, so the first yaw step's segment ends ``preview_s`` before the first switch: the yaw metrics
+    measure the response to the step, not the anticipation of the next one.
     """
     t, x, x_ref = _result_arrays(result)
     duration = float(t[-1] - t[0])
@@ -249,10 +255,14 @@ def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window:
             e = wrap_to_pi(e)
         overshoot: float | None = None
         if i == State.PSI and switches.size:
-            seg = t < switches[0] - _T_EPS * max(1.0, switches[0])
+            if preview_s < 0 or not np.isfinite(preview_s):
+                raise ValueError(f"preview_s must be a finite number >= 0 [s], got {preview_s!r}")
+            seg_end = switches[0] - preview_s
+            seg = t < seg_end - _T_EPS * max(1.0, abs(seg_end))
             ts, ys, yrs, es = t[seg], y[seg], y_ref[seg], e[seg]
             if ts.size < 2:
-                raise ValueError(f"the first yaw step [t0, {switches[0]}) holds fewer than 2 samples")
+                raise ValueError(f"the first yaw step [t0, {seg_end}) holds fewer than 2 samples "
+                                 f"(first switch {switches[0]} s, preview {preview_s} s)")
             w = min(window, 0.5 * float(ts[-1] - ts[0]))
             err = error_pct(ts, ys, yrs, w, angular=True)
             tr = settling_time(ts, es, threshold)

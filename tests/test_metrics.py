@@ -217,3 +217,20 @@ def test_estimation_rms_and_3sigma_fraction():
     with pytest.raises(ValueError, match="state"):
         fraction_within_3sigma(res, ("w",))
 
+
+
+def test_yaw_segment_ends_before_the_preview_of_the_next_step():
+    """With preview, the anticipation of the next yaw step must not count as the response to this one."""
+    from types import SimpleNamespace
+    t = np.arange(0.0, 20.0, 0.05)
+    x = np.zeros((t.size, 12)); x_ref = np.zeros((t.size, 12))
+    x_ref[:, State.PSI] = np.where(t < 10.0, 0.5, 0.0)
+    x[:, State.PSI] = 0.5 * (1 - np.exp(-t / 0.3))
+    x[t >= 5.0, State.PSI] -= 0.05 * (t[t >= 5.0] - 5.0) / 5.0  # drifts towards the next level
+    run = SimpleNamespace(t=t, x=x, x_ref=x_ref)
+    naive = tracking_table(run, axes=("psi",), yaw_switch_times=[10.0])["psi"]
+    aware = tracking_table(run, axes=("psi",), yaw_switch_times=[10.0], preview_s=5.0)["psi"]
+    assert naive["tr5_s"] == np.inf and naive["error_pct"] > 1.0
+    assert aware["tr5_s"] == pytest.approx(0.3 * np.log(20), abs=0.06) and aware["error_pct"] < 0.05
+    with pytest.raises(ValueError, match="preview_s"):
+        tracking_table(run, axes=("psi",), yaw_switch_times=[10.0], preview_s=-1.0)
