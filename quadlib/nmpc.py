@@ -1,0 +1,683 @@
+"""Multiple-shooting NMPC of thesis section 4.3, eqs. (4.33)-(4.62), with three solver backends.
+
+The optimal control problem solved every control period k is the NLP (4.53)/(4.54):
+
+    minimise    J_N = sum_{j=0}^{N-1} ||X_j - Xref_j||_Q^2 + ||U_j||_R^2          (4.40)-(4.42)
+    subject to  X_0 - X(k) = 0                                                     (4.49), first row
+                X_{j+1} - f(X_j, U_j) = 0,   j = 0..N-1                            (4.48)/(4.60)
+                U_min <= U_j <= U_max,       j = 0..N-1                            (4.61)
+                |phi_j|, |theta_j| <= tilt_ref_max,  j = 1..N                      (4.62)
+
+with f the explicit-Euler discretisation (4.47) of the model (3.30) (or RK4, optional), taken from
+:func:`quadlib.model.discrete_dynamics`: the NMPC never re-derives the equations.
+
+Layout of the NLP (built once, as CasADi SX, and checked against its own index maps):
+
+* decision vector ``w = [X_0, U_0, X_1, U_1, ..., X_{N-1}, U_{N-1}, X_N]`` (stage-wise).  This is a
+  permutation of the W of (4.44)/(4.56) (which lists all U first, then all X); the stage-wise order is the
+  one FATROP and HPIPM need to see the optimal-control structure.  ``dim w = 4N + 12(N+1)`` as in 4.3.4.
+* constraints ``g = [gap_0, init, gap_1, ..., gap_{N-1}]`` with ``gap_j = X_{j+1} - f(X_j, U_j)`` and
+  ``init = X_0 - X(k)``: the rows of G_2 in (4.49)/(4.60), permuted so that each stage reads
+  "dynamics to the next stage, then this stage's path constraints" (the block form FATROP/HPIPM accept).
+  The sign convention ``x_{k+1} - f(x_k, u_k)`` is the one FATROP requires (+I on X_{j+1}).
+* parameter ``p = [X(k) (12), Xref_0 (12), ..., Xref_N (12)]``: the measured/estimated state and the
+  reference matrix R_X(k) of (4.38), one vector so that the solver is built once.
+
+Choices where the thesis is silent or inconsistent (also surfaced in :class:`NMPCSettings`):
+
+* Table 4.4 prints ``Q = diag(1,1,1,1,1,1,1,1,1,1,0)`` (11 entries for 12 states).  We read it as ones on
+  the first 11 states and 0 on the yaw rate r: ``Q = diag(1, ..., 1, 0)`` with 12 entries.
+* (4.42) has no terminal (Mayer) term, so X_N enters only the last gap constraint and the bounds; U_{N-1}
+  is therefore driven to the smallest admissible ||U||_R (T = 0).  We keep the cost as printed.
+* The input penalty ||U_j||_R^2 is on U itself (not on U - U_hover), as printed in (4.40); it pulls the
+  thrust below m g and causes a small steady altitude lag.  Kept faithful.
+* (4.51) bounds X_U(k+j) for j in [0, N].  X_0 is pinned to the feedback state by (4.49); bounding it as
+  well only makes the NLP infeasible whenever a (noisy, estimated) feedback tilt exceeds the bound, so the
+  tilt bounds are applied to X_1..X_N.
+
+Backends (``NMPCSettings.backend``):
+
+* ``'ipopt'``: the thesis's interior-point solver (MUMPS).  Warm start: primal shift (4.57)-(4.59) plus
+  shifted multipliers with ``warm_start_init_point`` and a small initial barrier (see
+  :data:`IPOPT_WARM_OPTIONS`; measured in the module tests and ``quadlib.bench``).
+* ``'fatrop'``: the same NLP solved by FATROP (structure-exploiting interior point, Riccati-based linear
+  algebra) with the stage structure given explicitly (``structure_detection='manual'``).  FATROP's
+  CasADi interface takes only a primal initial guess; the warm solver uses a smaller initial barrier.
+* ``'rti'``: real-time iteration (one SQP step per control period, Diehl et al.).  The cost is a linear
+  least-squares term, so its Gauss-Newton Hessian is the exact, constant cost Hessian
+  ``blockdiag(2Q, 2R, ..., 2Q, 2R, 0)``; the dynamics are linearised at the shifted previous plan and
+  the resulting structured QP is solved by a CasADi ``conic`` solver (``rti_qp_solver``, default HPIPM).
+  The very first call (no previous plan) iterates the SQP to convergence (at most ``max_iter`` steps).
+
+Failure handling: a failed solve (solver reports failure, raises, or returns non-finite numbers; or a
+non-finite feedback state) never applies its result.  The controller applies the first control of the
+previous plan shifted by one step (4.58)-(4.59) (or, with no plan yet, the hover thrust clipped to the
+bounds), marks ``success=False, fallback=True`` and counts the event in :attr:`NMPC.counters`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from quadlib._validate import finite_array, positive, positive_int, psd_matrix, spd_matrix
+from quadlib.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
+from quadlib.params import InputLimits, QuadParams
+
+#: Solver backends and what each needs from the installed CasADi.
+BACKENDS = ("ipopt", "fatrop", "rti")
+INTEGRATORS = ("euler", "rk4")
+#: Structure-exploiting or sparse QP solvers usable by the RTI backend (CasADi ``conic`` plugins).
+RTI_QP_SOLVERS = ("hpipm", "osqp", "qrqp", "piqp", "proxqp")
+#: Thesis Table 4.4 weights, 12-entry reading of the printed diag(1,...,1,0) (see module docstring).
+Q_TABLE_4_4 = (1.0,) * 11 + (0.0,)
+R_TABLE_4_4 = (1.0, 1.0, 1.0, 1.0)
+#: Bounded (tilt) states of (4.62).
+TILT_STATES = (State.PHI, State.THETA)
+
+_COMMON_SOLVER_OPTIONS = {"print_time": False, "error_on_fail": False}
+#: IPOPT options for a cold solve (thesis solver, quiet).
+IPOPT_COLD_OPTIONS = {"print_level": 0, "sb": "yes"}
+#: IPOPT options added for warm-started solves: start from the shifted primal-dual point with a small
+#: barrier parameter and tight bound pushes (measured: ~3-5 iterations instead of ~14 at N = 100).
+IPOPT_WARM_OPTIONS = {"warm_start_init_point": "yes", "mu_init": 1e-6, "warm_start_bound_push": 1e-6,
+                      "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6}
+#: FATROP options added for warm-started solves (FATROP takes no dual guess through CasADi).
+FATROP_WARM_OPTIONS = {"mu_init": 1e-5, "bound_push": 1e-4}
+
+
+def available_backends() -> tuple[str, ...]:
+    """Backends whose solver plugin is present in the installed CasADi."""
+    out = []
+    for b in BACKENDS:
+        if b == "rti":
+            if any(ca.has_conic(q) for q in RTI_QP_SOLVERS):
+                out.append(b)
+        elif ca.has_nlpsol(b):
+            out.append(b)
+    return tuple(out)
+
+
+def available_rti_qp_solvers() -> tuple[str, ...]:
+    """QP solvers of :data:`RTI_QP_SOLVERS` present in the installed CasADi."""
+    return tuple(q for q in RTI_QP_SOLVERS if ca.has_conic(q))
+
+
+@dataclass(frozen=True)
+class NMPCSettings:
+    """Settings of the NMPC of section 4.3 (defaults: thesis Table 4.4).
+
+    Attributes
+    ----------
+    dt : sampling time T of (4.47) = length of one shooting interval [s] (Table 4.4: 0.05 s)
+    horizon : number of shooting intervals N (Table 4.4: 100, i.e. a 5 s prediction horizon)
+    Q : the 12 diagonal entries of the state weight of (4.40)-(4.41), order of (3.24), units
+        [1/unit(state)^2].  Default: Table 4.4's ``diag(1,...,1,0)`` printed with 11 entries for 12 states,
+        read as ones on x..q and 0 on the yaw rate r.  Must be >= 0 (positive semi-definite).
+    R : the 4 diagonal entries of the input weight of (4.40), [1/N^2, 1/(N m)^2 x3]; must be > 0
+        (positive definite).  Table 4.4: ``diag(1,1,1,1)``.
+    integrator : prediction model ``'euler'`` (thesis eq. 4.47) or ``'rk4'`` (one RK4 step per interval)
+    backend : ``'ipopt'`` (thesis), ``'fatrop'`` (same NLP, structure-exploiting) or ``'rti'``
+        (real-time iteration, one Gauss-Newton SQP step per control period)
+    max_iter : iteration limit of the NLP solver; for ``'rti'`` the limit of SQP steps of the first
+        (initialising) call, later calls take exactly one step
+    tol : convergence tolerance of the NLP solver (IPOPT ``tol``, FATROP ``tolerance``); for ``'rti'`` the
+        step-size tolerance ||dw||_inf that ends the initialising SQP iterations
+    warm_start : initialise each solve from the previous plan shifted by one step (4.57)-(4.59), with
+        multipliers where the backend takes them; ``False`` solves every problem from the cold guess
+    rti_qp_solver : CasADi ``conic`` plugin that solves the RTI QP (only used by ``backend='rti'``)
+    """
+
+    dt: float = 0.05
+    horizon: int = 100
+    Q: tuple[float, ...] = Q_TABLE_4_4
+    R: tuple[float, ...] = R_TABLE_4_4
+    integrator: str = "euler"
+    backend: str = "ipopt"
+    max_iter: int = 200
+    tol: float = 1e-8
+    warm_start: bool = True
+    rti_qp_solver: str = "piqp"
+
+    def __post_init__(self) -> None:
+        positive("NMPCSettings.dt", self.dt)
+        positive_int("NMPCSettings.horizon", self.horizon)
+        object.__setattr__(self, "Q", _diagonal("NMPCSettings.Q", self.Q, N_STATES, definite=False))
+        object.__setattr__(self, "R", _diagonal("NMPCSettings.R", self.R, N_INPUTS, definite=True))
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"NMPCSettings.integrator must be one of {list(INTEGRATORS)}, got {self.integrator!r}")
+        available = available_backends()
+        if self.backend not in BACKENDS:
+            raise ValueError(f"NMPCSettings.backend must be one of {list(BACKENDS)} (available in this CasADi "
+                             f"{ca.__version__}: {list(available)}), got {self.backend!r}")
+        if self.backend not in available:
+            raise ValueError(f"NMPCSettings.backend={self.backend!r} is not available in the installed CasADi "
+                             f"{ca.__version__}; available backends: {list(available)}")
+        positive_int("NMPCSettings.max_iter", self.max_iter)
+        positive("NMPCSettings.tol", self.tol)
+        if not isinstance(self.warm_start, bool):
+            raise ValueError(f"NMPCSettings.warm_start must be a bool, got {self.warm_start!r}")
+        if self.rti_qp_solver not in RTI_QP_SOLVERS:
+            raise ValueError(f"NMPCSettings.rti_qp_solver must be one of {list(RTI_QP_SOLVERS)} (available: "
+                             f"{list(available_rti_qp_solvers())}), got {self.rti_qp_solver!r}")
+        if self.backend == "rti" and not ca.has_conic(self.rti_qp_solver):
+            raise ValueError(f"NMPCSettings.rti_qp_solver={self.rti_qp_solver!r} is not available in the "
+                             f"installed CasADi; available: {list(available_rti_qp_solvers())}")
+
+    @property
+    def horizon_s(self) -> float:
+        """Prediction horizon length N T [s] (Table 4.4: 5 s)."""
+        return self.horizon * self.dt
+
+
+def _diagonal(name: str, value: Any, n: int, definite: bool) -> tuple[float, ...]:
+    """Validate ``n`` diagonal weight entries (PSD or PD) and return them as a tuple of floats."""
+    arr = np.asarray(value, dtype=float) if np.ndim(value) else np.asarray([value], dtype=float)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must be the {n} diagonal entries of a weight matrix, got shape {arr.shape}")
+    (spd_matrix if definite else psd_matrix)(name, arr, n)
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class NLPLayout:
+    """Index maps of the multiple-shooting NLP, built once with the NLP (see the module docstring).
+
+    Attributes (integer arrays)
+    ---------------------------
+    x : (N+1, 12) positions of X_j in the decision vector w
+    u : (N, 4) positions of U_j in w
+    g_init : (12,) rows of ``X_0 - X(k)`` in g
+    g_gap : (N, 12) rows of ``X_{j+1} - f(X_j, U_j)`` in g
+    p_x0 : (12,) positions of X(k) in the parameter vector p
+    p_ref : (N+1, 12) positions of Xref_j in p
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    g_init: np.ndarray
+    g_gap: np.ndarray
+    p_x0: np.ndarray
+    p_ref: np.ndarray
+
+    @property
+    def horizon(self) -> int:
+        return self.u.shape[0]
+
+    @property
+    def n_w(self) -> int:
+        return self.x.size + self.u.size
+
+    @property
+    def n_g(self) -> int:
+        return self.g_init.size + self.g_gap.size
+
+    @property
+    def n_p(self) -> int:
+        return self.p_x0.size + self.p_ref.size
+
+    @property
+    def costate(self) -> np.ndarray:
+        """(N+1, 12) rows of g whose multipliers are the costates lambda_0..lambda_N (init, gap_0..)."""
+        return np.vstack([self.g_init[None, :], self.g_gap])
+
+    @property
+    def stage_sizes(self) -> dict[str, list[int]]:
+        """Stage structure (FATROP/HPIPM 'manual' structure): nx, nu, ng per stage 0..N."""
+        N = self.horizon
+        return {"N": N, "nx": [N_STATES] * (N + 1), "nu": [N_INPUTS] * N + [0], "ng": [N_STATES] + [0] * N}
+
+
+@dataclass
+class NMPCSolution:
+    """Result of one NMPC solve.
+
+    Attributes
+    ----------
+    u : (4,) control to apply now, U(k) of (4.34) [N, N m, N m, N m] (clipped to the bounds (4.61))
+    U : (N, 4) planned controls P_U(k) of (4.34), rows = time
+    X : (N+1, 12) predicted states P_X(k) of (4.36), transposed to rows = time
+    success : the solver converged (RTI: the QP was solved) and returned finite numbers
+    status : solver status string (from the solver's own statistics)
+    iterations : NLP iterations (RTI: SQP steps)
+    solve_time : wall time of the solver call(s) [s] (``time.perf_counter``)
+    cost : optimal J_N of (4.42) (NaN when the solve failed)
+    fallback : the returned plan is the shifted previous plan (or hover), not a new solution
+    qp_iterations : RTI only: iterations of the QP solver summed over the SQP steps (None when the QP
+        solver does not report them)
+    """
+
+    u: np.ndarray
+    U: np.ndarray
+    X: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    cost: float
+    fallback: bool = False
+    qp_iterations: int | None = None
+
+
+def shift_stages(values: np.ndarray) -> np.ndarray:
+    """Shift a stage-wise array (rows = time) by one step, doubling the last row, (4.58)-(4.59)."""
+    values = np.asarray(values)
+    return np.concatenate([values[1:], values[-1:]], axis=0)
+
+
+class NMPC:
+    """The multiple-shooting NMPC (4.44)-(4.62), built once; :meth:`solve` per control period.
+
+    Parameters
+    ----------
+    settings : :class:`NMPCSettings`
+    params : model parameters of the prediction model (3.30)
+    limits : input bounds (4.61) and the tilt bound of (4.62)
+    """
+
+    def __init__(self, settings: NMPCSettings = NMPCSettings(), params: QuadParams = QuadParams(),
+                 limits: InputLimits = InputLimits()) -> None:
+        if not isinstance(settings, NMPCSettings):
+            raise ValueError(f"settings must be an NMPCSettings, got {type(settings).__name__}")
+        self.settings = settings
+        self.params = params
+        self.limits = limits
+        self.f_d = discrete_dynamics(params, settings.dt, settings.integrator, 1)
+        self._build_nlp()
+        self._build_bounds()
+        self._build_solvers()
+        self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+        self.reset()
+
+    # ---------------------------------------------------------------------------------------------
+    # construction
+    # ---------------------------------------------------------------------------------------------
+    def _build_nlp(self) -> None:
+        s = self.settings
+        N, nx, nu = s.horizon, N_STATES, N_INPUTS
+        X = [ca.SX.sym(f"X{j}", nx) for j in range(N + 1)]
+        U = [ca.SX.sym(f"U{j}", nu) for j in range(N)]
+        p = ca.SX.sym("p", nx * (N + 2))
+        x_k = p[:nx]
+        x_ref = ca.reshape(p[nx:], nx, N + 1)  # column j = Xref_j (column-major reshape of the stacked rows)
+        Qm, Rm = ca.diag(ca.DM(s.Q)), ca.diag(ca.DM(s.R))
+
+        w_parts: list[ca.SX] = []
+        g_parts: list[ca.SX] = []
+        ix = np.empty((N + 1, nx), dtype=int)
+        iu = np.empty((N, nu), dtype=int)
+        g_gap = np.empty((N, nx), dtype=int)
+        g_init = None
+        n_w = n_g = 0
+        cost = 0
+        for j in range(N):
+            w_parts += [X[j], U[j]]
+            ix[j] = n_w + np.arange(nx)
+            iu[j] = n_w + nx + np.arange(nu)
+            n_w += nx + nu
+            e = X[j] - x_ref[:, j]
+            cost += ca.bilin(Qm, e, e) + ca.bilin(Rm, U[j], U[j])            # (4.40)-(4.42)
+            g_parts.append(X[j + 1] - self.f_d(X[j], U[j]))                  # (4.48), FATROP sign
+            g_gap[j] = n_g + np.arange(nx)
+            n_g += nx
+            if j == 0:
+                g_parts.append(X[0] - x_k)                                    # (4.49) first row
+                g_init = n_g + np.arange(nx)
+                n_g += nx
+        w_parts.append(X[N])
+        ix[N] = n_w + np.arange(nx)
+        n_w += nx
+
+        w = ca.vertcat(*w_parts)
+        g = ca.vertcat(*g_parts)
+        layout = NLPLayout(x=ix, u=iu, g_init=g_init, g_gap=g_gap, p_x0=np.arange(nx),
+                           p_ref=nx + np.arange(nx * (N + 1)).reshape(N + 1, nx))
+        # --- size and index-map checks (no blind slicing) --------------------------------------
+        expected_w = nu * N + nx * (N + 1)                                    # dimension stated in 4.3.4
+        _check_size("decision vector w", w.shape, (expected_w, 1))
+        _check_size("constraints g", g.shape, (nx * (N + 1), 1))
+        _check_size("parameters p", p.shape, (nx * (N + 2), 1))
+        _check_size("layout n_w", (layout.n_w,), (expected_w,))
+        _check_size("layout n_g", (layout.n_g,), (g.shape[0],))
+        probe = ca.Function("probe", [w], [ca.vertcat(*X), ca.vertcat(*U)])
+        xs, us = (np.asarray(v).ravel() for v in probe(np.arange(expected_w, dtype=float)))
+        if not (np.array_equal(xs, ix.ravel()) and np.array_equal(us, iu.ravel())):
+            raise AssertionError("NMPC layout: index maps of X/U do not match the decision vector")
+        probe_p = ca.Function("probe_p", [p], [x_k, ca.vec(x_ref)])
+        pk, pr = (np.asarray(v).ravel() for v in probe_p(np.arange(p.shape[0], dtype=float)))
+        if not (np.array_equal(pk, layout.p_x0) and np.array_equal(pr, layout.p_ref.ravel())):
+            raise AssertionError("NMPC layout: index maps of the parameter vector do not match p")
+        jac = ca.Function("jac_probe", [w, p], [ca.jacobian(g, w)])(np.zeros(expected_w), np.zeros(p.shape[0]))
+        jac = np.asarray(ca.DM(jac).full())
+        eye = np.eye(nx)
+        ok = np.array_equal(jac[np.ix_(g_init, ix[0])], eye)
+        ok &= all(np.array_equal(jac[np.ix_(g_gap[j], ix[j + 1])], eye) for j in range(N))
+        if not ok:
+            raise AssertionError("NMPC layout: constraint rows do not have +I on the states they close")
+
+        self.layout = layout
+        self._w_sym, self._p_sym, self._g_sym, self._f_sym = w, p, g, cost
+        self.nlp = {"x": w, "p": p, "f": cost, "g": g}
+        self._cost_fn = ca.Function("J_N", [w, p], [cost], ["w", "p"], ["J"])
+        self._g_fn = ca.Function("G", [w, p], [g], ["w", "p"], ["g"])
+
+    def _build_bounds(self) -> None:
+        lay, lim = self.layout, self.limits
+        lbw = np.full(lay.n_w, -np.inf)
+        ubw = np.full(lay.n_w, np.inf)
+        lbw[lay.u] = lim.u_min                                               # (4.61)
+        ubw[lay.u] = lim.u_max
+        tilt = np.array(TILT_STATES, dtype=int)
+        lbw[lay.x[1:][:, tilt]] = -lim.tilt_ref_max                          # (4.62), X_1..X_N
+        ubw[lay.x[1:][:, tilt]] = lim.tilt_ref_max
+        self.lbw, self.ubw = lbw, ubw
+        self.lbg = np.zeros(lay.n_g)                                         # G_2(W) = 0 (4.49)
+        self.ubg = np.zeros(lay.n_g)
+        for name, arr, n in (("lbx", lbw, lay.n_w), ("ubx", ubw, lay.n_w), ("lbg", self.lbg, lay.n_g),
+                             ("ubg", self.ubg, lay.n_g)):
+            _check_size(name, arr.shape, (n,))
+        self.u_hover = np.clip(hover_input(self.params), lim.u_min, lim.u_max)
+
+    def _build_solvers(self) -> None:
+        s, lay = self.settings, self.layout
+        self._solver_warm = None
+        if s.backend == "ipopt":
+            cold = {**IPOPT_COLD_OPTIONS, "max_iter": s.max_iter, "tol": s.tol}
+            self._solver_cold = ca.nlpsol("nmpc_ipopt", "ipopt", self.nlp,
+                                          {**_COMMON_SOLVER_OPTIONS, "ipopt": cold})
+            if s.warm_start:
+                self._solver_warm = ca.nlpsol("nmpc_ipopt_warm", "ipopt", self.nlp,
+                                              {**_COMMON_SOLVER_OPTIONS, "ipopt": {**cold, **IPOPT_WARM_OPTIONS}})
+        elif s.backend == "fatrop":
+            cold = {"print_level": 0, "max_iter": s.max_iter, "tolerance": s.tol}
+            base = {**_COMMON_SOLVER_OPTIONS, "structure_detection": "manual", **lay.stage_sizes}
+            self._solver_cold = ca.nlpsol("nmpc_fatrop", "fatrop", self.nlp, {**base, "fatrop": cold})
+            if s.warm_start:
+                self._solver_warm = ca.nlpsol("nmpc_fatrop_warm", "fatrop", self.nlp,
+                                              {**base, "fatrop": {**cold, **FATROP_WARM_OPTIONS}})
+        else:
+            self._build_rti()
+        for solver in (self._solver_cold, self._solver_warm):
+            if solver is None or s.backend == "rti":
+                continue
+            for name, n in (("x0", lay.n_w), ("lbx", lay.n_w), ("ubx", lay.n_w), ("p", lay.n_p),
+                            ("lbg", lay.n_g), ("ubg", lay.n_g), ("lam_x0", lay.n_w), ("lam_g0", lay.n_g)):
+                _check_size(f"{solver.name()} input {name}", (solver.numel_in(name),), (n,))
+
+    def _build_rti(self) -> None:
+        """Gauss-Newton SQP pieces: constant cost Hessian, linear cost term, constraint linearisation."""
+        s, lay = self.settings, self.layout
+        w, p, g, f = self._w_sym, self._p_sym, self._g_sym, self._f_sym
+        H = ca.hessian(f, w)[0]
+        if ca.depends_on(H, ca.vertcat(w, p)):
+            raise AssertionError("RTI: the cost Hessian must be constant (linear least-squares cost (4.40))")
+        H = ca.DM(ca.evalf(H))
+        c = ca.substitute(ca.gradient(f, w), w, ca.DM.zeros(lay.n_w))  # f = 1/2 w'Hw + c(p)'w + const
+        J = ca.jacobian(g, w)
+        self._rti_lin = ca.Function("rti_lin", [w, p], [g, J, c], ["w", "p"], ["g", "J", "c"])
+        self._rti_H = H
+        qp_opts = dict(_COMMON_SOLVER_OPTIONS)
+        qp_opts.update(_rti_qp_options(s.rti_qp_solver, lay))
+        self._qp = ca.conic("nmpc_rti_qp", s.rti_qp_solver, {"h": H.sparsity(), "a": J.sparsity()}, qp_opts)
+        self._solver_cold = self._qp
+        _check_size("RTI QP h", (self._qp.size1_in("h"), self._qp.size2_in("h")), (lay.n_w, lay.n_w))
+        _check_size("RTI QP a", (self._qp.size1_in("a"), self._qp.size2_in("a")), (lay.n_g, lay.n_w))
+
+    # ---------------------------------------------------------------------------------------------
+    # warm start bookkeeping
+    # ---------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the previous plan (warm start) and zero the counters."""
+        self._plan_w: np.ndarray | None = None      # last accepted (or shifted) plan, decision vector
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        for key in self.counters:
+            self.counters[key] = 0
+
+    def _shift_w(self, w: np.ndarray) -> np.ndarray:
+        """Decision vector shifted by one stage, last state and control doubled, (4.57)-(4.59)."""
+        lay = self.layout
+        out = np.array(w, dtype=float, copy=True)
+        out[lay.x] = shift_stages(w[lay.x])
+        out[lay.u] = shift_stages(w[lay.u])
+        return out
+
+    def _shift_lam_x(self, lam_x: np.ndarray) -> np.ndarray:
+        return self._shift_w(lam_x)
+
+    def _shift_lam_g(self, lam_g: np.ndarray) -> np.ndarray:
+        rows = self.layout.costate
+        out = np.array(lam_g, dtype=float, copy=True)
+        out[rows] = shift_stages(lam_g[rows])
+        return out
+
+    def cold_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Initial guess without a previous plan: X_j = X(k) for all j, U_j = hover input."""
+        w = np.zeros(self.layout.n_w)
+        w[self.layout.x] = x0
+        w[self.layout.u] = self.u_hover
+        return w
+
+    def parameter_vector(self, x0: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
+        """p = [X(k), Xref_0, ..., Xref_N] through the layout's index maps."""
+        p = np.empty(self.layout.n_p)
+        p[self.layout.p_x0] = x0
+        p[self.layout.p_ref] = x_ref
+        return p
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(X (N+1, 12), U (N, 4)) of a decision vector."""
+        w = np.asarray(w, dtype=float).ravel()
+        return w[self.layout.x], w[self.layout.u]
+
+    def constraint_values(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """g(w, p) of the NLP (for diagnostics and tests)."""
+        return np.asarray(self._g_fn(w, p)).ravel()
+
+    def cost(self, w: np.ndarray, p: np.ndarray) -> float:
+        """J_N(w; p) of (4.42)."""
+        return float(self._cost_fn(w, p))
+
+    # ---------------------------------------------------------------------------------------------
+    # solve
+    # ---------------------------------------------------------------------------------------------
+    def solve(self, x0, x_ref) -> NMPCSolution:
+        """Solve the NLP (4.53) for feedback state ``x0`` (12,) and reference ``x_ref`` (N+1, 12).
+
+        ``x_ref`` row j is X^ref(k+j) of (4.38).  A non-finite ``x0`` is treated as a solver failure
+        (fallback, counted); a wrongly shaped or non-finite reference raises ``ValueError``.
+        """
+        N = self.settings.horizon
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (N_STATES,):
+            raise ValueError(f"x0 must have shape ({N_STATES},) (state of eq. 3.24), got shape {x0.shape}")
+        x_ref = finite_array("x_ref", x_ref)
+        if x_ref.shape != (N + 1, N_STATES):
+            raise ValueError(f"x_ref must have shape (N+1, 12) = ({N + 1}, {N_STATES}) (reference matrix R_X(k) "
+                             f"of (4.38), rows = time), got shape {x_ref.shape}")
+        shifted = None if self._plan_w is None else self._shift_w(self._plan_w)
+        if not np.all(np.isfinite(x0)):
+            return self._fallback(shifted, x0, "non-finite feedback state", 0, 0.0)
+        p = self.parameter_vector(x0, x_ref)
+        if self.settings.backend == "rti":
+            return self._solve_rti(x0, p, shifted)
+        return self._solve_nlp(x0, p, shifted)
+
+    def _solve_nlp(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None) -> NMPCSolution:
+        warm = self.settings.warm_start and shifted is not None
+        args = dict(p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        if warm:
+            solver = self._solver_warm
+            args["x0"] = shifted
+            args["lam_x0"] = self._shift_lam_x(self._lam_x)
+            args["lam_g0"] = self._shift_lam_g(self._lam_g)
+        else:
+            solver = self._solver_cold
+            args["x0"] = self.cold_guess(x0)
+        t0 = time.perf_counter()
+        try:
+            sol = solver(**args)
+            error = None
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
+            sol, error = None, exc
+        solve_time = time.perf_counter() - t0
+        if error is not None:
+            return self._fallback(shifted, x0, f"solver raised: {error}", 0, solve_time)
+        stats = solver.stats()
+        status = _status_string(stats)
+        iterations = int(stats.get("iter_count", -1))
+        w = np.asarray(sol["x"]).ravel()
+        lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        cost = float(sol["f"])
+        finite = np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x)) and np.all(np.isfinite(lam_g))
+        if not (bool(stats.get("success", False)) and finite and math.isfinite(cost)):
+            return self._fallback(shifted, x0, status, iterations, solve_time)
+        self._plan_w, self._lam_x, self._lam_g = w, lam_x, lam_g
+        return self._solution(w, True, status, iterations, solve_time, cost)
+
+    def _solve_rti(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None) -> NMPCSolution:
+        s, lay = self.settings, self.layout
+        initialising = shifted is None or not s.warm_start
+        w = self.cold_guess(x0) if initialising else shifted
+        lam_x = np.zeros(lay.n_w) if (initialising or self._lam_x is None) else self._shift_lam_x(self._lam_x)
+        lam_a = np.zeros(lay.n_g) if (initialising or self._lam_g is None) else self._shift_lam_g(self._lam_g)
+        max_steps = s.max_iter if initialising else 1
+        qp_iter: int | None = 0
+        status = "not run"
+        t0 = time.perf_counter()
+        try:
+            for step in range(1, max_steps + 1):
+                g_k, J_k, c_k = self._rti_lin(w, p)
+                rhs = ca.mtimes(J_k, w) - g_k          # J (w_new - w) + g(w) = 0  <=>  J w_new = J w - g
+                sol = self._qp(h=self._rti_H, g=c_k, a=J_k, lba=rhs, uba=rhs, lbx=self.lbw, ubx=self.ubw,
+                               x0=w, lam_x0=lam_x, lam_a0=lam_a)
+                stats = self._qp.stats()
+                status = _status_string(stats)
+                n_qp = int(stats.get("iter_count", -1))
+                qp_iter = None if (qp_iter is None or n_qp < 0) else qp_iter + n_qp  # -1: not reported
+                w_new = np.asarray(sol["x"]).ravel()
+                lam_x, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
+                ok = bool(stats.get("success", False)) and np.all(np.isfinite(w_new))
+                if not ok:
+                    break
+                step_norm = float(np.max(np.abs(w_new - w)))
+                w = w_new
+                if initialising and step_norm <= s.tol * (1.0 + float(np.max(np.abs(w)))):
+                    break
+            error = None
+        except RuntimeError as exc:
+            ok, error = False, exc
+        solve_time = time.perf_counter() - t0
+        if error is not None:
+            return self._fallback(shifted, x0, f"QP solver raised: {error}", 0, solve_time)
+        if not ok:
+            return self._fallback(shifted, x0, status, step, solve_time, qp_iter)
+        self._plan_w, self._lam_x, self._lam_g = w, lam_x, lam_a
+        return self._solution(w, True, status, step, solve_time, self.cost(w, p), qp_iterations=qp_iter)
+
+    # ---------------------------------------------------------------------------------------------
+    def _solution(self, w: np.ndarray, success: bool, status: str, iterations: int, solve_time: float,
+                  cost: float, fallback: bool = False, qp_iterations: int | None = None) -> NMPCSolution:
+        X, U = self.unpack(w)
+        u = np.clip(U[0], self.limits.u_min, self.limits.u_max)  # IPOPT may relax bounds by ~1e-8
+        return NMPCSolution(u=u, U=U, X=X, success=success, status=status, iterations=iterations,
+                            solve_time=solve_time, cost=cost, fallback=fallback, qp_iterations=qp_iterations)
+
+    def _fallback(self, shifted: np.ndarray | None, x0: np.ndarray, status: str, iterations: int,
+                  solve_time: float, qp_iterations: int | None = None) -> NMPCSolution:
+        """Failed solve: apply the shifted previous plan (4.58)-(4.59), or hover when there is none."""
+        self.counters["nmpc_failures"] += 1
+        self.counters["nmpc_fallbacks"] += 1
+        if shifted is not None:
+            self._plan_w = shifted                    # the plan we now follow; duals keep their shift too
+            if self._lam_g is not None:
+                self._lam_x, self._lam_g = self._shift_lam_x(self._lam_x), self._shift_lam_g(self._lam_g)
+            return self._solution(shifted, False, f"fallback (shifted plan): {status}", iterations,
+                                  solve_time, float("nan"), fallback=True, qp_iterations=qp_iterations)
+        N = self.settings.horizon
+        U = np.tile(self.u_hover, (N, 1))
+        X = np.full((N + 1, N_STATES), np.nan)
+        if np.all(np.isfinite(x0)):
+            X[0] = x0
+            for j in range(N):
+                X[j + 1] = np.asarray(self.f_d(X[j], U[j])).ravel()
+        return NMPCSolution(u=self.u_hover.copy(), U=U, X=X, success=False, status=f"fallback (hover): {status}",
+                            iterations=iterations, solve_time=solve_time, cost=float("nan"), fallback=True,
+                            qp_iterations=qp_iterations)
+
+
+class NMPCController:
+    """Closed-loop wrapper of :class:`NMPC` implementing the :mod:`quadlib.sim` controller protocol.
+
+    At time ``t`` [s] the reference horizon is ``reference.states(t + T * arange(N+1))`` (R_X(k) of
+    (4.38), T = ``nmpc.settings.dt``), the NLP is solved and the first control is returned.
+
+    After each call, :attr:`last_info` holds ``solve_time`` [s], ``iterations``, ``success``, ``fallback``,
+    ``cost`` and ``prediction`` (the (N+1, 12) matrix P_X(k) of (4.36)), so that ``Result.info`` stacks
+    them over the run (``Result.info["prediction"]`` has shape (K, N+1, 12)).  :attr:`predictions` keeps
+    the same matrices, :attr:`solutions` the full :class:`NMPCSolution` objects, and :attr:`counters` the
+    failure / fallback counts of the run.
+    """
+
+    def __init__(self, nmpc: NMPC, reference) -> None:
+        if not isinstance(nmpc, NMPC):
+            raise ValueError(f"nmpc must be an NMPC, got {type(nmpc).__name__}")
+        if not callable(getattr(reference, "states", None)):
+            raise ValueError("reference must provide states(t) -> (..., 12)")
+        self.nmpc = nmpc
+        self.reference = reference
+        self._offsets = nmpc.settings.dt * np.arange(nmpc.settings.horizon + 1)
+        self.reset()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self.nmpc.counters)
+
+    def reset(self) -> None:
+        self.nmpc.reset()
+        self.predictions: list[np.ndarray] = []
+        self.solutions: list[NMPCSolution] = []
+        self.last_info: dict[str, Any] = {}
+
+    def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
+        x_ref = self.reference.states(float(t) + self._offsets)
+        sol = self.nmpc.solve(x, x_ref)
+        self.predictions.append(sol.X)
+        self.solutions.append(sol)
+        self.last_info = {"solve_time": sol.solve_time, "iterations": sol.iterations, "success": sol.success,
+                          "fallback": sol.fallback, "cost": sol.cost, "prediction": sol.X}
+        return sol.u
+
+
+# -------------------------------------------------------------------------------------------------
+def _check_size(name: str, got: tuple, expected: tuple) -> None:
+    if tuple(got) != tuple(expected):
+        raise AssertionError(f"NMPC: {name} has size {tuple(got)}, expected {tuple(expected)}")
+
+
+def _status_string(stats: dict) -> str:
+    status = stats.get("return_status", stats.get("unified_return_status", "unknown"))
+    if not isinstance(status, str):
+        status = f"{status} ({stats.get('unified_return_status', '?')})"
+    return status
+
+
+def _rti_qp_options(name: str, layout: NLPLayout) -> dict:
+    """Options of the RTI QP solver (quiet, structure given where the solver takes it)."""
+    if name == "hpipm":
+        return {**layout.stage_sizes, "hpipm": {"mode": "speed", "iter_max": 100, "res_g_max": 1e-6,
+                                                "res_b_max": 1e-6, "res_d_max": 1e-6, "res_m_max": 1e-6}}
+    if name == "osqp":
+        return {"osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "polish": True,
+                         "max_iter": 20000}, "warm_start_primal": True, "warm_start_dual": True}
+    if name == "qrqp":
+        return {"print_iter": False, "print_header": False, "print_info": False}
+    if name == "piqp":
+        return {"piqp": {"verbose": False}}
+    if name == "proxqp":
+        return {"proxqp": {"verbose": False}}
+    raise ValueError(f"unknown RTI QP solver {name!r}")
