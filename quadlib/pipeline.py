@@ -47,7 +47,8 @@ NOTEBOOKS = (
                   "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json")),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "
                                  "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4."),
-    NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, with PASS/FAIL."),
+    NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, with PASS/FAIL.",
+                 (), ("reproduction.md", "reproduction.json", "figures_index.json")),
 )
 #: Seconds a single cell may run before the execution fails (a hung cell must not hang CI).
 CELL_TIMEOUT_FULL = 3600

@@ -136,23 +136,26 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
         path = Path(results_dir) / f"{name}.json"
         extra[name] = read_json(results_dir, name) if path.exists() else None
     a = analyses or {}
-    claims = [
-        _cmp_claim(ours, "NMPC's tracking error beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1",
-                   "table_4_5_full_state", "error_pct", "NMPC", "PD"),
-        _cmp_claim(ours, "NMPC's T_r(5%) beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1",
-                   "table_4_5_full_state", "tr5_s", "NMPC", "PD"),
-        _cmp_claim(ours, "NMPC still beats PD with the EKF (error on x, y, z)", "Table 4.6, 4.6.2",
-                   "table_4_6_ekf", "error_pct", "NMPC", "PD"),
-        _cmp_claim(ours, "Follower NMPC's tracking error beats follower PD's on x, y, z", "Table 5.3, 5.4.1",
-                   "table_5_3_follower_full_state", "error_pct", "NMPC", "PD"),
-        _cmp_claim(ours, "Follower NMPC's T_r(5%) beats follower PD's on x, y, z", "Table 5.3, 5.4.1",
-                   "table_5_3_follower_full_state", "tr5_s", "NMPC", "PD"),
-    ]
+    comparisons = (
+        ("NMPC's tracking error beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1",
+         "table_4_5_full_state", "error_pct"),
+        ("NMPC's T_r(5%) beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1", "table_4_5_full_state", "tr5_s"),
+        ("NMPC still beats PD with the EKF (error on x, y, z)", "Table 4.6, 4.6.2", "table_4_6_ekf", "error_pct"),
+        ("Follower NMPC's tracking error beats follower PD's on x, y, z", "Table 5.3, 5.4.1",
+         "table_5_3_follower_full_state", "error_pct"),
+        ("Follower NMPC's T_r(5%) beats follower PD's on x, y, z", "Table 5.3, 5.4.1",
+         "table_5_3_follower_full_state", "tr5_s"),
+        ("Follower NMPC still beats follower PD with the EKF (error on x, y, z)", "Table 5.4, 5.4.2",
+         "table_5_4_follower_ekf", "error_pct"),
+    )
+    claims = [_cmp_claim(ours, text, source, key, metric, "NMPC", "PD", analysis=a.get(text, ""))
+              for text, source, key, metric in comparisons]
     # EKF-based errors exceed full-state errors, for both controllers (4.6.2, 5.4.2)
-    for full_key, ekf_key, source in (("table_4_5_full_state", "table_4_6_ekf", "4.6.2"),
-                                      ("table_5_3_follower_full_state", "table_5_4_follower_ekf", "5.4.2")):
+    for full_key, ekf_key, source, who in (("table_4_5_full_state", "table_4_6_ekf", "4.6.2", "leader, ch. 4"),
+                                           ("table_5_3_follower_full_state", "table_5_4_follower_ekf", "5.4.2",
+                                            "follower, ch. 5")):
         for controller in ("PD", "NMPC"):
-            text = f"EKF-based errors exceed full-state errors ({controller}, {full_key[:9].replace('_', ' ')})"
+            text = f"EKF-based errors exceed full-state errors ({controller}, {who})"
             vals = [(ax, _metric(ours, full_key, controller, ax, "error_pct"),
                      _metric(ours, ekf_key, controller, ax, "error_pct")) for ax in ("x", "y", "z")]
             if any(f is None or e is None for _, f, e in vals):
