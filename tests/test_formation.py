@@ -8,10 +8,10 @@ import pytest
 
 from quadlib.follower import (FOLLOWER_GAIN_NAMES, FollowerGAConfig, FollowerPD, FollowerPDGains,
                               FollowerTuningCase, follower_cost_terms, leader_trajectory, tune_follower_pd)
-from quadlib.formation import (E, FormationGeometry, V, body_to_earth, body_velocity_reference_to_earth,
+from quadlib.formation import (FormationGeometry, V, body_to_earth, body_velocity_reference_to_earth,
                                desired_position, earth_to_body, error_model, error_model_B_inverse,
                                follower_reference_horizon, formation_error, formation_velocity, leader_motion,
-                               lyapunov, naive_leader_prediction, pd_follower_reference, relative_position)
+                               lyapunov, naive_leader_prediction, pd_follower_reference)
 from quadlib.model import N_STATES, State
 from quadlib.multi import NOT_NMPC, AgentSpec, FormationResult, FormationScenario, run_formation
 from quadlib.noise import NoiseModel
