@@ -192,9 +192,11 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
         claims.append(Claim(text, "4.6.1", None, "nmpc_timing missing", a.get(text, "")))
     else:
         ratio = tm["nmpc_median_ms"] / tm["pd_step_median_ms"]
+        # wall times differ between runs: the evidence states the order of magnitude only, so that the
+        # report stays byte-identical across reruns (the measured values are in results/nmpc_timing.json)
         claims.append(Claim(text, "4.6.1", ratio > 10,
-                            f"NMPC median solve {tm['nmpc_median_ms']:.2f} ms vs PD step "
-                            f"{tm['pd_step_median_ms']:.4f} ms ({ratio:.0f}x)", a.get(text, "")))
+                            f"NMPC median solve / PD step = 10^{math.log10(ratio):.0f} "
+                            f"(measured: results/nmpc_timing.json)", a.get(text, "")))
     # EKF accuracy
     text = "The EKF estimates are accurate (position RMS below the GPS noise)"
     ee = extra["ekf_estimation"]

@@ -64,3 +64,28 @@ def test_failing_cell_names_notebook_and_cell(tmp_path):
         # a negative T_FINAL is rejected by the notebook's setup cell
         execute_notebook("01_quadrotor_model", {"QUICK": True, "T_FINAL": -1.0, "OUTPUT_ROOT": str(tmp_path)},
                          tmp_path, timeout=120)
+
+
+@pytest.mark.notebook
+def test_every_reported_key_has_a_counterpart(quick_run):
+    from quadlib.report import missing_counterparts
+    root, _ = quick_run
+    assert missing_counterparts(root / "results") == []
+
+
+@pytest.mark.notebook
+def test_quick_reruns_are_byte_identical(quick_run, tmp_path):
+    """Two quick-mode runs give byte-identical tables and figures (seeded RNGs, stripped PNG metadata)."""
+    from quadlib.results import TIMING_RESULTS
+    first, _ = quick_run
+    reproduce(quick=True, output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False)
+    compared = 0
+    for sub, pattern in (("results", "*.json"), ("results", "*.md"), ("figures", "*.png")):
+        for a in sorted((first / sub).glob(pattern)):
+            if a.name in TIMING_RESULTS:
+                continue
+            b = tmp_path / sub / a.name
+            assert b.exists(), b
+            assert a.read_bytes() == b.read_bytes(), f"{sub}/{a.name} differs between two runs"
+            compared += 1
+    assert compared >= 20
