@@ -29,8 +29,12 @@ Choices where the thesis is silent or inconsistent (also surfaced in :class:`NMP
   the first 11 states and 0 on the yaw rate r: ``Q = diag(1, ..., 1, 0)`` with 12 entries.
 * (4.42) has no terminal (Mayer) term, so X_N enters only the last gap constraint and the bounds; U_{N-1}
   is therefore driven to the smallest admissible ||U||_R (T = 0).  We keep the cost as printed.
-* The input penalty ||U_j||_R^2 is on U itself (not on U - U_hover), as printed in (4.40); it pulls the
-  thrust below m g and causes a small steady altitude lag.  Kept faithful.
+* The input penalty ||U_j||_R^2 is on U itself (not on U - U_hover), as printed in (4.40).  Together with
+  the free end state of (4.42) it makes every plan cut the thrust over the last intervals (falling costs
+  little there), and the plan compensates by staying above the altitude ramp early on: the closed loop
+  settles at a constant altitude offset above the reference (measured: +1.2 mm at N = 100, +2.6 cm at
+  N = 40).  Kept faithful by default; ``NMPCSettings.input_reference='hover'`` penalises U - U_hover
+  instead, which removes the offset (down to ~1e-5 m, the Euler-model mismatch).
 * (4.51) bounds X_U(k+j) for j in [0, N].  X_0 is pinned to the feedback state by (4.49); bounding it as
   well only makes the NLP infeasible whenever a (noisy, estimated) feedback tilt exceeds the bound, so the
   tilt bounds are applied to X_1..X_N.
@@ -71,6 +75,8 @@ from quadlib.params import InputLimits, QuadParams
 #: Solver backends and what each needs from the installed CasADi.
 BACKENDS = ("ipopt", "fatrop", "rti")
 INTEGRATORS = ("euler", "rk4")
+#: What the input weight R of (4.40) is measured from (see NMPCSettings.input_reference).
+INPUT_REFERENCES = ("zero", "hover")
 #: Structure-exploiting or sparse QP solvers usable by the RTI backend (CasADi ``conic`` plugins).
 RTI_QP_SOLVERS = ("hpipm", "osqp", "qrqp", "piqp", "proxqp")
 #: Thesis Table 4.4 weights, 12-entry reading of the printed diag(1,...,1,0) (see module docstring).
@@ -130,6 +136,9 @@ class NMPCSettings:
     warm_start : initialise each solve from the previous plan shifted by one step (4.57)-(4.59), with
         multipliers where the backend takes them; ``False`` solves every problem from the cold guess
     rti_qp_solver : CasADi ``conic`` plugin that solves the RTI QP (only used by ``backend='rti'``)
+    input_reference : what the input term of (4.40) penalises: ``'zero'`` = ||U||_R^2 as printed (thesis;
+        with the free end state it leaves a small constant altitude offset, see the module docstring), or
+        ``'hover'`` = ||U - U_hover||_R^2 with U_hover = [m g, 0, 0, 0] (not in the thesis; removes it)
     """
 
     dt: float = 0.05
@@ -142,6 +151,7 @@ class NMPCSettings:
     tol: float = 1e-8
     warm_start: bool = True
     rti_qp_solver: str = "piqp"
+    input_reference: str = "zero"
 
     def __post_init__(self) -> None:
         positive("NMPCSettings.dt", self.dt)
@@ -164,6 +174,9 @@ class NMPCSettings:
         if self.rti_qp_solver not in RTI_QP_SOLVERS:
             raise ValueError(f"NMPCSettings.rti_qp_solver must be one of {list(RTI_QP_SOLVERS)} (available: "
                              f"{list(available_rti_qp_solvers())}), got {self.rti_qp_solver!r}")
+        if self.input_reference not in INPUT_REFERENCES:
+            raise ValueError(f"NMPCSettings.input_reference must be one of {list(INPUT_REFERENCES)}, "
+                             f"got {self.input_reference!r}")
         if self.backend == "rti" and not ca.has_conic(self.rti_qp_solver):
             raise ValueError(f"NMPCSettings.rti_qp_solver={self.rti_qp_solver!r} is not available in the "
                              f"installed CasADi; available: {list(available_rti_qp_solvers())}")
@@ -242,11 +255,13 @@ class NMPCSolution:
     U : (N, 4) planned controls P_U(k) of (4.34), rows = time
     X : (N+1, 12) predicted states P_X(k) of (4.36), transposed to rows = time
     success : the solver converged (RTI: the QP was solved) and returned finite numbers
-    status : solver status string (from the solver's own statistics)
+    status : solver status string from the solver's own statistics (e.g. IPOPT ``'Solve_Succeeded'``), or
+        ``'non-finite feedback state'`` / ``'solver exception'`` for failures detected before/around the call
     iterations : NLP iterations (RTI: SQP steps)
     solve_time : wall time of the solver call(s) [s] (``time.perf_counter``)
     cost : optimal J_N of (4.42) (NaN when the solve failed)
     fallback : the returned plan is the shifted previous plan (or hover), not a new solution
+    detail : what the fallback did, or the exception message (empty for a normal solve)
     qp_iterations : RTI only: iterations of the QP solver summed over the SQP steps (None when the QP
         solver does not report them)
     """
@@ -261,6 +276,7 @@ class NMPCSolution:
     cost: float
     fallback: bool = False
     qp_iterations: int | None = None
+    detail: str = ""
 
 
 def shift_stages(values: np.ndarray) -> np.ndarray:
@@ -305,6 +321,7 @@ class NMPC:
         x_k = p[:nx]
         x_ref = ca.reshape(p[nx:], nx, N + 1)  # column j = Xref_j (column-major reshape of the stacked rows)
         Qm, Rm = ca.diag(ca.DM(s.Q)), ca.diag(ca.DM(s.R))
+        u_ref = ca.DM(self._input_reference())
 
         w_parts: list[ca.SX] = []
         g_parts: list[ca.SX] = []
@@ -320,7 +337,8 @@ class NMPC:
             iu[j] = n_w + nx + np.arange(nu)
             n_w += nx + nu
             e = X[j] - x_ref[:, j]
-            cost += ca.bilin(Qm, e, e) + ca.bilin(Rm, U[j], U[j])            # (4.40)-(4.42)
+            du = U[j] - u_ref                                                 # u_ref = 0 in (4.40)
+            cost += ca.bilin(Qm, e, e) + ca.bilin(Rm, du, du)                 # (4.40)-(4.42)
             g_parts.append(X[j + 1] - self.f_d(X[j], U[j]))                  # (4.48), FATROP sign
             g_gap[j] = n_g + np.arange(nx)
             n_g += nx
@@ -364,6 +382,12 @@ class NMPC:
         self.nlp = {"x": w, "p": p, "f": cost, "g": g}
         self._cost_fn = ca.Function("J_N", [w, p], [cost], ["w", "p"], ["J"])
         self._g_fn = ca.Function("G", [w, p], [g], ["w", "p"], ["g"])
+
+    def _input_reference(self) -> np.ndarray:
+        """The input the R-term of (4.40) pulls towards: 0 (thesis) or the hover input (T = m g)."""
+        if self.settings.input_reference == "hover":
+            return hover_input(self.params)
+        return np.zeros(N_INPUTS)
 
     def _build_bounds(self) -> None:
         lay, lim = self.layout, self.limits
@@ -526,7 +550,7 @@ class NMPC:
             sol, error = None, exc
         solve_time = time.perf_counter() - t0
         if error is not None:
-            return self._fallback(shifted, x0, f"solver raised: {error}", 0, solve_time)
+            return self._fallback(shifted, x0, "solver exception", 0, solve_time, detail=str(error))
         stats = solver.stats()
         status = _status_string(stats)
         iterations = int(stats.get("iter_count", -1))
@@ -573,7 +597,7 @@ class NMPC:
             ok, error = False, exc
         solve_time = time.perf_counter() - t0
         if error is not None:
-            return self._fallback(shifted, x0, f"QP solver raised: {error}", 0, solve_time)
+            return self._fallback(shifted, x0, "QP solver exception", 0, solve_time, detail=str(error))
         if not ok:
             return self._fallback(shifted, x0, status, step, solve_time, qp_iter)
         self._plan_w, self._lam_x, self._lam_g = w, lam_x, lam_a
@@ -588,7 +612,7 @@ class NMPC:
                             solve_time=solve_time, cost=cost, fallback=fallback, qp_iterations=qp_iterations)
 
     def _fallback(self, shifted: np.ndarray | None, x0: np.ndarray, status: str, iterations: int,
-                  solve_time: float, qp_iterations: int | None = None) -> NMPCSolution:
+                  solve_time: float, qp_iterations: int | None = None, detail: str = "") -> NMPCSolution:
         """Failed solve: apply the shifted previous plan (4.58)-(4.59), or hover when there is none."""
         self.counters["nmpc_failures"] += 1
         self.counters["nmpc_fallbacks"] += 1
@@ -596,8 +620,10 @@ class NMPC:
             self._plan_w = shifted                    # the plan we now follow; duals keep their shift too
             if self._lam_g is not None:
                 self._lam_x, self._lam_g = self._shift_lam_x(self._lam_x), self._shift_lam_g(self._lam_g)
-            return self._solution(shifted, False, f"fallback (shifted plan): {status}", iterations,
-                                  solve_time, float("nan"), fallback=True, qp_iterations=qp_iterations)
+            sol = self._solution(shifted, False, status, iterations, solve_time, float("nan"), fallback=True,
+                                 qp_iterations=qp_iterations)
+            sol.detail = detail or "applied the shifted previous plan (4.58)-(4.59)"
+            return sol
         N = self.settings.horizon
         U = np.tile(self.u_hover, (N, 1))
         X = np.full((N + 1, N_STATES), np.nan)
@@ -605,9 +631,9 @@ class NMPC:
             X[0] = x0
             for j in range(N):
                 X[j + 1] = np.asarray(self.f_d(X[j], U[j])).ravel()
-        return NMPCSolution(u=self.u_hover.copy(), U=U, X=X, success=False, status=f"fallback (hover): {status}",
-                            iterations=iterations, solve_time=solve_time, cost=float("nan"), fallback=True,
-                            qp_iterations=qp_iterations)
+        return NMPCSolution(u=self.u_hover.copy(), U=U, X=X, success=False, status=status, iterations=iterations,
+                            solve_time=solve_time, cost=float("nan"), fallback=True, qp_iterations=qp_iterations,
+                            detail=detail or "no previous plan: applied the hover input clipped to the bounds")
 
 
 class NMPCController:

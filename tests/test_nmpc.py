@@ -1,0 +1,265 @@
+"""Tests of the multiple-shooting NMPC (thesis section 4.3) and its backends.
+
+Short horizons (N = 20) where the thesis's N = 100 is not the point; the backend-agreement test uses N = 100.
+"""
+import casadi as ca
+import numpy as np
+import pytest
+
+from quadlib.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input, plant_step
+from quadlib.nmpc import (BACKENDS, NMPC, NMPCController, NMPCSettings, Q_TABLE_4_4, available_backends,
+                          shift_stages)
+from quadlib.params import InputLimits, QuadParams
+from quadlib.pd import CascadePD, PDGains
+from quadlib.reference import chapter4_reference
+from quadlib.sim import run_closed_loop
+
+DT = 0.05
+N_SHORT = 20
+LIM = InputLimits()
+POSITION = [State.X, State.Y, State.Z]
+TILT = [State.PHI, State.THETA]
+
+
+def x0_chapter4() -> np.ndarray:
+    """Initial condition of section 4.5: x = y = 0.3 m, everything else 0."""
+    x = np.zeros(N_STATES)
+    x[State.X] = x[State.Y] = 0.3
+    return x
+
+
+def ref_horizon(reference, t: float, N: int) -> np.ndarray:
+    return reference.states(t + DT * np.arange(N + 1))
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return chapter4_reference()
+
+
+@pytest.fixture(scope="module")
+def nmpc_short():
+    return NMPC(NMPCSettings(horizon=N_SHORT))
+
+
+# --- the NLP ---------------------------------------------------------------------------------------------
+
+def test_defaults_are_table_4_4():
+    s = NMPCSettings()
+    assert (s.dt, s.horizon, s.horizon_s) == (0.05, 100, pytest.approx(5.0))
+    assert s.Q == (1.0,) * 11 + (0.0,) and s.Q[State.R] == 0.0 and s.Q == Q_TABLE_4_4
+    assert s.R == (1.0,) * 4 and (s.integrator, s.backend) == ("euler", "ipopt")
+
+
+def test_layout_sizes_and_stagewise_order(nmpc_short):
+    lay, N = nmpc_short.layout, N_SHORT
+    assert lay.n_w == N_INPUTS * N + N_STATES * (N + 1)          # dimension of W, section 4.3.4
+    assert lay.n_g == N_STATES * (N + 1) and lay.n_p == N_STATES * (N + 2)
+    # stage-wise [X0, U0, X1, U1, ..., XN]: every index used once, stages contiguous and increasing
+    all_idx = np.sort(np.concatenate([lay.x.ravel(), lay.u.ravel()]))
+    assert np.array_equal(all_idx, np.arange(lay.n_w))
+    assert np.all(lay.u[:, 0] == lay.x[:-1, -1] + 1) and np.all(lay.x[1:, 0] == lay.u[:, -1] + 1)
+    assert nmpc_short.lbw.shape == (lay.n_w,) and nmpc_short.lbg.shape == (lay.n_g,)
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_first_solution_satisfies_constraints_and_bounds(reference, integrator):
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, integrator=integrator))
+    x0 = x0_chapter4()
+    sol = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
+    assert sol.success and not sol.fallback and sol.iterations > 0 and sol.solve_time > 0
+    assert sol.X.shape == (N_SHORT + 1, N_STATES) and sol.U.shape == (N_SHORT, N_INPUTS)
+    # equality constraints (4.49), recomputed independently of the NLP with the model's discretisation
+    f = discrete_dynamics(QuadParams(), DT, integrator, 1)
+    assert np.max(np.abs(sol.X[0] - x0)) <= 1e-6
+    for j in range(N_SHORT):
+        gap = sol.X[j + 1] - np.asarray(f(sol.X[j], sol.U[j])).ravel()
+        assert np.max(np.abs(gap)) <= 1e-6, f"gap-closing constraint {j} violated by {np.max(np.abs(gap))}"
+    # bounds (4.61)-(4.62) (IPOPT relaxes bounds by at most ~1e-8), the applied control exactly
+    assert np.all(sol.U >= LIM.u_min - 1e-7) and np.all(sol.U <= LIM.u_max + 1e-7)
+    assert np.all(np.abs(sol.X[1:, TILT]) <= LIM.tilt_ref_max + 1e-7)
+    assert np.all(sol.u >= LIM.u_min) and np.all(sol.u <= LIM.u_max)
+    # the cost is J_N of (4.42): no terminal term, the last control only pays ||U||_R^2 -> T = 0
+    xr = ref_horizon(reference, 0.0, N_SHORT)
+    e = sol.X[:-1] - xr[:-1]
+    J = np.sum(e**2 * np.array(Q_TABLE_4_4)) + np.sum(sol.U**2)
+    assert sol.cost == pytest.approx(J, rel=1e-9)
+    # (the unconstrained optimum T = 0 lies on the bound with a zero multiplier: an interior point
+    # approaches such a degenerate bound only like sqrt(mu), hence the looser tolerance on T)
+    assert sol.U[-1, 0] == pytest.approx(LIM.thrust_min, abs=1e-3)
+    assert np.max(np.abs(sol.U[-1, 1:])) <= 1e-6
+
+
+def test_tilt_thrust_and_moment_bounds_become_active_far_from_the_reference(reference):
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT))
+    x0 = np.zeros(N_STATES)
+    x0[State.X], x0[State.XDOT] = -5.0, -10.0   # 5 m behind the reference and flying away at 10 m/s
+    sol = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
+    assert sol.success
+    assert np.max(np.abs(sol.X[1:, State.THETA])) == pytest.approx(LIM.tilt_ref_max, abs=1e-6)
+    assert np.max(sol.U[:, 0]) == pytest.approx(LIM.thrust_max, abs=1e-6)
+    assert np.max(np.abs(sol.U[:, 1:])) == pytest.approx(LIM.moment_max, abs=1e-6)
+    assert np.all(np.abs(sol.X[1:, TILT]) <= LIM.tilt_ref_max + 1e-7)
+    assert np.all(sol.U >= LIM.u_min - 1e-7) and np.all(sol.U <= LIM.u_max + 1e-7)
+
+
+def test_shift_doubles_the_last_stage():
+    P = np.arange(12.0).reshape(4, 3)
+    S = shift_stages(P)                                             # (4.58)-(4.59)
+    assert np.array_equal(S[:-1], P[1:]) and np.array_equal(S[-1], P[-1])
+
+
+# --- closed loop ----------------------------------------------------------------------------------------
+
+def test_closed_loop_respects_input_bounds_and_records_predictions(reference):
+    ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT)), reference)
+    res = run_closed_loop(ctrl, reference, x0_chapter4(), 1.0, DT)
+    K = len(res.u)
+    assert K == 20
+    assert np.all(res.u >= LIM.u_min) and np.all(res.u <= LIM.u_max)
+    assert res.info["prediction"].shape == (K, N_SHORT + 1, N_STATES) and len(ctrl.predictions) == K
+    assert np.all(res.info["success"]) and not np.any(res.info["fallback"])
+    assert res.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+    # the prediction starts at the state fed back, and the applied input is the plan's first control
+    assert np.allclose(res.info["prediction"][:, 0], res.x[:-1], atol=1e-6)
+    ctrl.reset()
+    assert ctrl.predictions == [] and ctrl.nmpc._plan_w is None
+
+
+def test_warm_start_reduces_iterations(reference):
+    x0 = x0_chapter4()
+    iters = {}
+    for warm in (True, False):
+        nmpc = NMPC(NMPCSettings(horizon=N_SHORT, warm_start=warm))
+        first = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
+        x1 = plant_step(x0, first.u, DT, QuadParams())
+        second = nmpc.solve(x1, ref_horizon(reference, DT, N_SHORT))
+        assert first.success and second.success
+        iters[warm] = (first.iterations, second.iterations)
+    assert iters[True][0] == iters[False][0]             # the first solve is cold in both cases
+    assert iters[True][1] < iters[False][1], iters
+
+
+def test_fatrop_matches_ipopt_on_the_first_solve(reference):
+    assert ca.has_nlpsol("fatrop") and "fatrop" in available_backends()
+    N = 100                                              # Table 4.4
+    x0, xr = x0_chapter4(), ref_horizon(reference, 0.0, N)
+    sols = {b: NMPC(NMPCSettings(horizon=N, backend=b)).solve(x0, xr) for b in ("ipopt", "fatrop")}
+    assert sols["ipopt"].success and sols["fatrop"].success
+    assert np.max(np.abs(sols["fatrop"].u - sols["ipopt"].u)) <= 1e-5
+    assert sols["fatrop"].cost == pytest.approx(sols["ipopt"].cost, rel=1e-7)
+
+
+def test_rti_is_stable_and_tracks_close_to_ipopt(reference):
+    assert "rti" in available_backends()
+    runs = {}
+    for backend in ("ipopt", "rti"):
+        ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT, backend=backend)), reference)
+        runs[backend] = run_closed_loop(ctrl, reference, x0_chapter4(), 40 * DT, DT)
+    rti, ipopt = runs["rti"], runs["ipopt"]
+    assert rti.counters["nmpc_failures"] == 0 and np.all(rti.info["success"])
+    assert np.all(rti.info["iterations"][1:] == 1)      # one SQP step per control period after the first
+    assert np.all(rti.u >= LIM.u_min) and np.all(rti.u <= LIM.u_max)
+    assert np.max(np.abs(rti.x[:, POSITION] - ipopt.x[:, POSITION])) < 1e-3
+    assert np.max(np.abs(rti.u - ipopt.u)) < 5e-2
+    err = np.linalg.norm(rti.x[:, POSITION] - rti.x_ref[:, POSITION], axis=1)
+    assert np.max(err) <= err[0] + 1e-9 and err[-1] < 0.6 * err[0]   # converging, not drifting away
+
+
+def test_nmpc_beats_cascade_pd_on_x_y_and_shows_the_thrust_penalty_offset_on_z(reference):
+    """Thesis headline (Table 4.5): NMPC tracks better than the cascade PD.
+
+    Measured as the RMS error over the last 3 s of a 10 s run (after the initial transient).  It holds on
+    x and y.  On z it does not with the thesis's cost: ||U||_R^2 of (4.40) penalises the total thrust and
+    (4.42) leaves the end state free, so every plan cuts the thrust at the end of the horizon and the
+    closed loop settles at a constant offset above the altitude ramp, while the PD (gravity feed-forward,
+    exact ramp velocity) tracks z almost exactly.  With ``input_reference='hover'`` the offset vanishes.
+    """
+    t_final, window = 10.0, 3.0
+    x0 = x0_chapter4()
+
+    def steady(res):
+        m = res.t >= t_final - window - 1e-9
+        err = res.x[m][:, POSITION] - res.x_ref[m][:, POSITION]
+        return np.sqrt(np.mean(err**2, axis=0)), err
+
+    pd = run_closed_loop(CascadePD(PDGains.thesis_table_4_3(), reference, 0.01), reference, x0, t_final, 0.01)
+    nm = {}
+    for u_ref in ("zero", "hover"):
+        ctrl = NMPCController(NMPC(NMPCSettings(horizon=40, input_reference=u_ref)), reference)
+        nm[u_ref] = run_closed_loop(ctrl, reference, x0, t_final, DT)
+        assert nm[u_ref].counters["nmpc_failures"] == 0
+    e_pd, _ = steady(pd)
+    e_nm, err_nm = steady(nm["zero"])
+    e_hover, _ = steady(nm["hover"])
+    assert e_nm[0] < 0.5 * e_pd[0] and e_nm[1] < 0.5 * e_pd[1], (e_nm, e_pd)
+    assert e_hover[0] < 0.5 * e_pd[0] and e_hover[1] < 0.5 * e_pd[1], (e_hover, e_pd)
+    z_err = err_nm[:, 2]
+    assert np.all(z_err > 0) and np.ptp(z_err) < 0.1 * np.mean(z_err)   # a constant offset above the ramp
+    assert e_nm[2] > e_pd[2]                              # the documented deviation from the thesis
+    assert e_hover[2] < 0.01 * e_nm[2]                    # ... and it is the thrust penalty's
+
+
+# --- failures -------------------------------------------------------------------------------------------
+
+def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(reference):
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT))
+    x0 = x0_chapter4()
+    good = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
+    assert good.success
+    # infeasible problem: with Euler (4.47) theta_1 = theta_0 + T q_0 > tilt_ref_max whatever U_0 is
+    bad_x = x0.copy()
+    bad_x[State.THETA], bad_x[State.Q] = 1.0, 10.0
+    sol = nmpc.solve(bad_x, ref_horizon(reference, DT, N_SHORT))
+    assert not sol.success and sol.fallback and np.all(np.isfinite(sol.u))
+    assert np.allclose(sol.u, np.clip(good.U[1], LIM.u_min, LIM.u_max))       # shifted plan, (4.59)
+    assert np.allclose(sol.X[:-1], good.X[1:]) and np.allclose(sol.X[-1], good.X[-1])
+    assert nmpc.counters == {"nmpc_failures": 1, "nmpc_fallbacks": 1}
+    # a non-finite feedback state (e.g. a diverged estimator) is a failure too, and walks the plan on
+    sol2 = nmpc.solve(np.full(N_STATES, np.nan), ref_horizon(reference, 2 * DT, N_SHORT))
+    assert sol2.fallback and np.allclose(sol2.u, np.clip(good.U[2], LIM.u_min, LIM.u_max))
+    assert sol2.status == "non-finite feedback state"
+    assert nmpc.counters == {"nmpc_failures": 2, "nmpc_fallbacks": 2}
+    # and it recovers as soon as the problem is solvable again
+    assert nmpc.solve(x0, ref_horizon(reference, 3 * DT, N_SHORT)).success
+    nmpc.reset()
+    assert nmpc.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+
+
+def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(reference):
+    ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT, max_iter=1)), reference)
+    res = run_closed_loop(ctrl, reference, x0_chapter4(), 3 * DT, DT)
+    assert res.counters == {"nmpc_failures": 3, "nmpc_fallbacks": 3}
+    assert not np.any(res.info["success"]) and np.all(res.info["fallback"])
+    assert np.all(np.isfinite(res.u))
+    assert np.allclose(res.u[0], np.clip(hover_input(QuadParams()), LIM.u_min, LIM.u_max))
+
+
+# --- bad input ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"horizon": 0}, r"horizon must be an integer >= 1"),
+    ({"dt": 0.0}, r"dt must be > 0"),
+    ({"dt": -0.05}, r"dt must be > 0"),
+    ({"Q": (1.0,) * 11 + (-1.0,)}, r"Q must be positive semi-definite"),
+    ({"Q": (1.0,) * 11}, r"Q must be the 12 diagonal entries"),
+    ({"R": (1.0, 1.0, 1.0, 0.0)}, r"R must be positive definite"),
+    ({"backend": "acados"}, r"backend must be one of \['ipopt', 'fatrop', 'rti'\] \(available"),
+    ({"integrator": "rk45"}, r"integrator must be one of"),
+    ({"max_iter": 0}, r"max_iter must be an integer >= 1"),
+    ({"rti_qp_solver": "gurobi"}, r"rti_qp_solver must be one of"),
+])
+def test_bad_settings_raise_helpful_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        NMPCSettings(**kwargs)
+
+
+def test_all_backends_available_in_the_pinned_casadi():
+    assert available_backends() == BACKENDS
+
+
+def test_bad_reference_shape_raises(nmpc_short, reference):
+    with pytest.raises(ValueError, match=r"x_ref must have shape \(N\+1, 12\) = \(21, 12\)"):
+        nmpc_short.solve(x0_chapter4(), ref_horizon(reference, 0.0, N_SHORT - 1))
+    with pytest.raises(ValueError, match=r"x0 must have shape \(12,\)"):
+        nmpc_short.solve(np.zeros(10), ref_horizon(reference, 0.0, N_SHORT))
