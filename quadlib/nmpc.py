@@ -50,8 +50,19 @@ Backends (``NMPCSettings.backend``):
 * ``'rti'``: real-time iteration (one SQP step per control period, Diehl et al.).  The cost is a linear
   least-squares term, so its Gauss-Newton Hessian is the exact, constant cost Hessian
   ``blockdiag(2Q, 2R, ..., 2Q, 2R, 0)``; the dynamics are linearised at the shifted previous plan and
-  the resulting structured QP is solved by a CasADi ``conic`` solver (``rti_qp_solver``, default HPIPM).
-  The very first call (no previous plan) iterates the SQP to convergence (at most ``max_iter`` steps).
+  the resulting sparse QP is solved by a CasADi ``conic`` solver (``rti_qp_solver``).  Default PIQP
+  (sparse interior point): it was the fastest of the wheel's QP solvers on this problem and never failed
+  (N = 100, median per QP: PIQP ~5 ms, OSQP ~5-7 ms, HPIPM ~10 ms through CasADi's interface, which
+  bounds every variable; QRQP ~12 ms; PROXQP ~35 ms; FATROP's conic interface aborts on an internal
+  assertion).  The very first call (no previous plan) iterates the SQP to convergence (at most
+  ``max_iter`` steps), so that the real-time iterations start from a converged plan.
+
+Performance (N = 100, chapter-4 scenario, 2-core machine, see :mod:`quadlib.bench`): median solve time per
+control period roughly IPOPT 10-17 ms (3-4 iterations warm, 15 cold), FATROP 10-12 ms (9 warm, 15 cold),
+RTI 6-9 ms; all far below the 50 ms period, so no code generation is used: JIT-compiling the N = 100 NLP
+with ``gcc -O1`` ran for more than 11 minutes and 5 GB of memory without finishing, while the function
+evaluations are only about a quarter of a FATROP solve.  No solver threads are configured (CasADi's
+bundled OpenBLAS/MUMPS use at most the 2 available cores).
 
 Failure handling: a failed solve (solver reports failure, raises, or returns non-finite numbers; or a
 non-finite feedback state) never applies its result.  The controller applies the first control of the
@@ -62,7 +73,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -129,8 +140,9 @@ class NMPCSettings:
     integrator : prediction model ``'euler'`` (thesis eq. 4.47) or ``'rk4'`` (one RK4 step per interval)
     backend : ``'ipopt'`` (thesis), ``'fatrop'`` (same NLP, structure-exploiting) or ``'rti'``
         (real-time iteration, one Gauss-Newton SQP step per control period)
-    max_iter : iteration limit of the NLP solver; for ``'rti'`` the limit of SQP steps of the first
-        (initialising) call, later calls take exactly one step
+    max_iter : iteration limit of the NLP solver (default 200; IPOPT's own default is 3000, but a
+        real-time controller prefers a counted fallback to a long solve); for ``'rti'`` the limit of SQP
+        steps of the first (initialising) call, later calls take exactly one step
     tol : convergence tolerance of the NLP solver (IPOPT ``tol``, FATROP ``tolerance``); for ``'rti'`` the
         step-size tolerance ||dw||_inf that ends the initialising SQP iterations
     warm_start : initialise each solve from the previous plan shifted by one step (4.57)-(4.59), with
@@ -261,9 +273,9 @@ class NMPCSolution:
     solve_time : wall time of the solver call(s) [s] (``time.perf_counter``)
     cost : optimal J_N of (4.42) (NaN when the solve failed)
     fallback : the returned plan is the shifted previous plan (or hover), not a new solution
-    detail : what the fallback did, or the exception message (empty for a normal solve)
     qp_iterations : RTI only: iterations of the QP solver summed over the SQP steps (None when the QP
         solver does not report them)
+    detail : what the fallback did, or the exception message (empty for a normal solve)
     """
 
     u: np.ndarray

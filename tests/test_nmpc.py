@@ -263,3 +263,20 @@ def test_bad_reference_shape_raises(nmpc_short, reference):
         nmpc_short.solve(x0_chapter4(), ref_horizon(reference, 0.0, N_SHORT - 1))
     with pytest.raises(ValueError, match=r"x0 must have shape \(12,\)"):
         nmpc_short.solve(np.zeros(10), ref_horizon(reference, 0.0, N_SHORT))
+
+
+# --- benchmark helper -----------------------------------------------------------------------------------
+
+def test_benchmark_single_returns_plain_json():
+    import json
+
+    from quadlib.bench import benchmark_single
+
+    out = benchmark_single(backends=("fatrop", "rti"), steps=4, horizon=10)
+    assert list(out["backends"]) == ["ipopt", "fatrop", "rti"]          # IPOPT always run as reference
+    json.dumps(out)                                                       # plain JSON-able
+    for name, row in out["backends"].items():
+        assert row["failures"] == 0 and row["median_ms"] > 0 and row["speedup_vs_ipopt"] > 0, name
+        assert row["rms_position_diff_vs_ipopt_m"] < 1e-3, name
+    assert out["backends"]["ipopt"]["rms_position_diff_vs_ipopt_m"] == 0.0
+    assert out["backends"]["rti"]["max_iterations"] == 1
