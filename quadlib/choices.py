@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadlib.ga import GAConfig
-from quadlib.metrics import DEFAULT_WINDOW_S, SETTLING_THRESHOLD
+from quadlib.metrics import ANGLE_SCALE, DEFAULT_WINDOW_S, SETTLING_THRESHOLD
+from quadlib.nmpc import Q_TABLE_4_4
 from quadlib.model import PLANT_MAX_STEP
 from quadlib.noise import NoiseModel
 from quadlib.params import InputLimits, QuadParams
@@ -86,6 +87,26 @@ def all_choices() -> list[Choice]:
                "the classical 5 % settling time applied to the tracking error"),
         Choice("Overshoot (%)", "not defined", "step overshoot of psi on the first yaw step (python-control)",
                "only the yaw reference has steps; '/' for x, y, z as in the thesis"),
+        Choice("Yaw metrics with preview", "not discussed",
+               "the NMPC's first yaw step is evaluated up to one horizon (5 s) before the next switch",
+               "from then on the NMPC sees the next step and turns early (preview), which is not the step response"),
+        Choice("Followers' yaw Error (%)", "not defined", f"normalised by {ANGLE_SCALE:.4g} rad (pi)",
+               "the followers' yaw reference is the leader's heading, ~0: a relative error would be meaningless"),
+        Choice("NMPC Q of Table 4.4", "diag(1,1,1,1,1,1,1,1,1,1,0): 11 entries for 12 states",
+               "diag(" + ",".join(f"{q:g}" for q in Q_TABLE_4_4) + ")", "ones on x..q, 0 on the yaw rate r"),
+        Choice("Follower NMPC Q of Table 5.2", "11 ones for 12 states", "Q = I (12 ones)",
+               "the missing entry read as 1, so the formation controller's yaw-rate reference is tracked"),
+        Choice("NMPC input penalty (4.40)", "||U||_R^2", "||U||_R^2 as printed (not U - U_hover)",
+               "kept faithful; it pulls the thrust below m g and causes a small steady altitude lag"),
+        Choice("NMPC tilt bounds (4.62)", "on X_U(k+j), j in [0, N]", "on X_1 .. X_N",
+               "X_0 is pinned to the (noisy) feedback; bounding it too makes the NLP infeasible"),
+        Choice("Follower velocity over the horizon in (5.62)", "v_i(k+j), unknown in advance",
+               "v_i^ref itself, so e(k+j+1) = (I - T K) e(k+j)", "the follower is assumed to track its reference"),
+        Choice("Follower PD attitude-reference rate", "d e_phi/dt of (5.34), not specified",
+               "exact derivative of (5.32)-(5.33) through the model (3.10), 0.1 s low-pass on v_ref",
+               "a finite difference of the noisy EKF velocity makes the moments chatter and the followers fall"),
+        Choice("Chapter-5 gains", "Tables 4.3 and 5.1", "our own GA results (notebooks 02 and 05)",
+               "the reproduction re-runs the tuning; the thesis's gains are scored under the same cost"),
     ]
     return out
 

@@ -54,6 +54,8 @@ SETTLING_THRESHOLD = 0.05
 DEFAULT_WINDOW_S = 10.0
 #: States whose errors are angles, wrapped to (-pi, pi] before any metric.
 ANGLE_STATES = (State.PHI, State.THETA, State.PSI)
+#: Normaliser of Error (%) for an angle whose reference is identically zero (the followers' yaw) [rad].
+ANGLE_SCALE = math.pi
 #: Relative tolerance on time comparisons [-] (sample times are k * dt in floating point).
 _T_EPS = 1e-9
 
@@ -103,8 +105,12 @@ def _t_end(t: np.ndarray, t_end) -> float:
 
 # --- the three table columns ----------------------------------------------------------------------------
 
-def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: bool = False) -> float:
+def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: bool = False,
+              scale: float | None = None) -> float:
     """Error (%): 100 * RMS(y - y_ref) over [t_end - window, t_end] / max over the run of |y_ref|.
+
+    ``scale`` replaces max|y_ref| as the normaliser where the reference is identically zero (the
+    followers' yaw: we normalise by pi rad, the range of a wrapped angle, see :data:`ANGLE_SCALE`).
 
     Parameters
     ----------
@@ -129,9 +135,10 @@ def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: b
     e = y - y_ref
     if angular:
         e = wrap_to_pi(e)
-    scale = float(np.max(np.abs(y_ref)))
+    scale = float(np.max(np.abs(y_ref))) if scale is None else positive("scale", scale)
     if scale == 0.0:
-        raise ValueError("y_ref is identically zero: the relative error of error_pct is undefined")
+        raise ValueError("y_ref is identically zero: the relative error of error_pct is undefined "
+                         "(pass an explicit scale)")
     return float(100.0 * np.sqrt(np.mean(e[mask] ** 2)) / scale)
 
 
@@ -319,3 +326,36 @@ def fraction_within_3sigma(result, states: Sequence = (State.X, State.Y, State.Z
         i = _state_index(s)
         out[STATE_NAMES[i]] = float(np.mean(np.abs(err[:, i]) <= n_sigma * np.sqrt(P_diag[:, i])))
     return out
+
+
+def follower_tracking_table(result, follower: int, window: float | None = None,
+                            threshold: float = SETTLING_THRESHOLD) -> dict[str, dict[str, float | None]]:
+    """Table 5.3/5.4 metrics of follower ``follower`` (1 = F1) of a :class:`quadlib.multi.FormationResult`.
+
+    Axes x, y, z, psi (against the follower's reference: positions of (5.64), the leader's altitude and
+    heading) and the velocity loops xdot, ydot (earth frame, against the formation controller's references)
+    and psidot (the Euler yaw rate of (3.19) against psi'_ref of (5.25)).  Error (%) and T_r(5%) as in
+    :func:`tracking_table`; the yaw reference is identically 0 in the thesis scenario, so its Error (%) is
+    normalised by :data:`ANGLE_SCALE` instead of max|psi_ref|.  No overshoot (the thesis prints none).
+    """
+    from quadlib.model import euler_rates
+
+    t = _time_vector(result.t)
+    i = int(follower)
+    if not 1 <= i < result.x.shape[1]:
+        raise ValueError(f"follower must be in 1..{result.x.shape[1] - 1} (0 is the leader), got {follower!r}")
+    x, x_ref = result.x[:, i], result.x_ref[:, i]
+    duration = float(t[-1] - t[0])
+    window = min(DEFAULT_WINDOW_S, 0.5 * duration) if window is None else positive("window", window)
+    signals = {name: (x[:, idx], x_ref[:, idx]) for name, idx in
+               (("x", State.X), ("y", State.Y), ("z", State.Z), ("psi", State.PSI),
+                ("xdot", State.XDOT), ("ydot", State.YDOT))}
+    signals["psidot"] = (euler_rates(x)[:, 2], result.v_ref[:, i - 1, 2])
+    table: dict[str, dict[str, float | None]] = {}
+    for name, (y, y_ref) in signals.items():
+        angular = name == "psi"
+        e = wrap_to_pi(y_ref - y) if angular else y_ref - y
+        scale = ANGLE_SCALE if angular else None
+        table[name] = {"error_pct": error_pct(t, y, y_ref, window, angular=angular, scale=scale),
+                       "tr5_s": settling_time(t, e, threshold)}
+    return table

@@ -46,7 +46,12 @@ NOTEBOOKS = (
                  ("table_4_5_full_state.json", "table_4_5_full_state.md", "table_4_6_ekf.json",
                   "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json")),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "
-                                 "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4."),
+                                 "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4.",
+                 _figs(*[f"5.{n}" for n in range(4, 27)]),
+                 ("table_5_1_follower_pd.json", "table_5_1_follower_pd.md", "table_5_3_follower_full_state.json",
+                  "table_5_3_follower_full_state.md", "table_5_4_follower_ekf.json", "table_5_4_follower_ekf.md",
+                  "prediction_ablation.json", "prediction_ablation.md", "formation_summary.json",
+                  "chapter_5_scenario.json", "table_5_2_follower_nmpc.json")),
     NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, with PASS/FAIL.",
                  (), ("reproduction.md", "reproduction.json", "figures_index.json")),
 )

@@ -167,3 +167,141 @@ def plot_ga_history(best_per_generation, title: str = "GA: best J_G per generati
     ax.set_ylabel(r"best $J_G$")
     ax.set_title(title)
     return fig
+
+
+# --- chapter 5: formations ------------------------------------------------------------------------------
+
+def plot_formation_errors(fr, follower: int, title: str):
+    """Formation errors e_x, e_y, e_psi of one follower, (5.14)-(5.16) (Figure 5.4)."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 5.5), sharex=True)
+    labels = (r"$e_x$ [m]", r"$e_y$ [m]", r"$e_\psi$ [rad]")
+    for k, (ax, label) in enumerate(zip(axes, labels)):
+        ax.plot(fr.t, fr.formation_error[:, follower - 1, k], label="true")
+        if fr.formation_error_est is not None:
+            ax.plot(fr.t, fr.formation_error_est[:, follower - 1, k], lw=0.8, alpha=0.7, label="from estimates")
+        ax.set_ylabel(label)
+    axes[0].legend(loc="best")
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    return fig
+
+
+def plot_velocity_tracking(fr, follower: int, title: str):
+    """Follower velocities against the formation controller's references (Figures 5.9, 5.19)."""
+    from quadlib.model import euler_rates
+    i = follower
+    x, x_ref = fr.x[:, i], fr.x_ref[:, i]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 5.5), sharex=True)
+    series = ((x[:, State.XDOT], x_ref[:, State.XDOT], r"$\dot x$ [m/s]"),
+              (x[:, State.YDOT], x_ref[:, State.YDOT], r"$\dot y$ [m/s]"),
+              (euler_rates(x)[:, 2], fr.v_ref[:, i - 1, 2], r"$\dot\psi$ [rad/s]"))
+    for ax, (y, y_ref, label) in zip(axes, series):
+        ax.plot(fr.t, y_ref, "k--", label="reference")
+        ax.plot(fr.t, y, label="true")
+        ax.set_ylabel(label)
+    axes[0].legend(loc="best")
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    return fig
+
+
+def _agent_style(k: int, names):
+    return {"color": f"C{k}", "label": names[k]}
+
+
+def plot_formation_3d(fr, title: str, snapshots: int = 6):
+    """Trajectories of all agents in 3D with the V shape drawn at a few instants (Figures 5.13, 5.25)."""
+    fig = plt.figure(figsize=(6.5, 5.5))
+    ax = fig.add_subplot(projection="3d")
+    names = fr.agent_names
+    for k in range(fr.n_agents):
+        ax.plot(*fr.x[:, k, :3].T, **_agent_style(k, names))
+    for idx in np.linspace(0, len(fr.t) - 1, snapshots).astype(int):
+        for f in range(1, fr.n_agents):
+            seg = fr.x[idx, [0, f], :3]
+            ax.plot(*seg.T, color="0.5", lw=0.8, ls=":")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend(loc="upper left")
+    fig.suptitle(title)
+    return fig
+
+
+def plot_formation_plane(fr, title: str, plane: str = "yz", snapshots: int = 6):
+    """All agents projected on a plane ('yz' for Figures 5.14, 5.26; 'xy' for the V shape from above)."""
+    axes_idx = {"xy": (State.X, State.Y), "yz": (State.Y, State.Z), "xz": (State.X, State.Z)}
+    if plane not in axes_idx:
+        raise ValueError(f"plane must be one of {sorted(axes_idx)}, got {plane!r}")
+    a, b = axes_idx[plane]
+    fig, ax = plt.subplots(figsize=(6, 5))
+    names = fr.agent_names
+    for k in range(fr.n_agents):
+        ax.plot(fr.x[:, k, a], fr.x[:, k, b], **_agent_style(k, names))
+    for idx in np.linspace(0, len(fr.t) - 1, snapshots).astype(int):
+        for f in range(1, fr.n_agents):
+            ax.plot(fr.x[idx, [0, f], a], fr.x[idx, [0, f], b], color="0.5", lw=0.8, ls=":")
+        ax.plot(fr.x[idx, :, a], fr.x[idx, :, b], "k.", ms=4)
+    ax.set_xlabel(f"{STATE_NAMES[a]} [m]")
+    ax.set_ylabel(f"{STATE_NAMES[b]} [m]")
+    ax.legend(loc="best")
+    fig.suptitle(title)
+    return fig
+
+
+def plot_leader_velocity_predictions(fr, state: int, title: str, instants=(0.0, 2.0, 5.0, 10.0, 20.0)):
+    """The leader's NMPC-predicted velocity over the horizon at a few instants, against what it flew
+    (Figures 5.23, 5.24)."""
+    if fr.predictions is None:
+        raise ValueError("this formation run kept no NMPC predictions")
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(fr.t, fr.x[:, 0, state], "k", lw=1.6, label="leader (flown)")
+    dt = fr.meta["dt"]
+    for j, t0 in enumerate(instants):
+        k = int(round(t0 / dt))
+        if k >= fr.predictions.shape[0]:
+            continue
+        pred = fr.predictions[k, 0, :, state]
+        valid = np.isfinite(pred)
+        ax.plot(fr.t[k] + dt * np.arange(pred.size)[valid], pred[valid], ls="--", color=f"C{j}",
+                label=f"predicted at t = {fr.t[k]:g} s")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"{STATE_NAMES[state]} [{STATE_UNITS[state]}]")
+    ax.legend(loc="best", fontsize=7)
+    fig.suptitle(title)
+    return fig
+
+
+def formation_animation(fr, frames: int = 80, interval_ms: int = 80):
+    """An HTML5/JS animation (``matplotlib.animation`` -> ``to_jshtml``) of the formation seen from above."""
+    from matplotlib import animation
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    xy = fr.x[:, :, [State.X, State.Y]]
+    pad = 0.5
+    ax.set_xlim(xy[..., 0].min() - pad, xy[..., 0].max() + pad)
+    ax.set_ylim(xy[..., 1].min() - pad, xy[..., 1].max() + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    names = fr.agent_names
+    trails = [ax.plot([], [], color=f"C{k}", lw=0.8, alpha=0.6)[0] for k in range(fr.n_agents)]
+    dots = [ax.plot([], [], "o", color=f"C{k}", label=names[k])[0] for k in range(fr.n_agents)]
+    links = [ax.plot([], [], color="0.4", lw=1.0)[0] for _ in range(fr.n_agents - 1)]
+    stamp = ax.text(0.02, 0.95, "", transform=ax.transAxes)
+    ax.legend(loc="upper right")
+    idx = np.linspace(0, len(fr.t) - 1, frames).astype(int)
+
+    def draw(n):
+        k = idx[n]
+        for a in range(fr.n_agents):
+            trails[a].set_data(xy[:k + 1, a, 0], xy[:k + 1, a, 1])
+            dots[a].set_data([xy[k, a, 0]], [xy[k, a, 1]])
+        for f in range(1, fr.n_agents):
+            links[f - 1].set_data(xy[k, [0, f], 0], xy[k, [0, f], 1])
+        stamp.set_text(f"t = {fr.t[k]:.1f} s")
+        return trails + dots + links + [stamp]
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(idx), interval=interval_ms, blit=True)
+    html = anim.to_jshtml()
+    plt.close(fig)
+    return html
