@@ -4,10 +4,17 @@
 figures go to ``figures/``, the tables to ``results/``, executed notebooks and their HTML to ``reports/``.
 ``--quick`` runs the same notebooks in quick mode and, unless told otherwise, writes everything under
 ``reports/quick/`` so that a smoke run never overwrites the committed full-mode figures and tables.
+
+Results are never half-written: the notebooks write into a staging copy of ``figures/`` and ``results/``
+(``<reports>/.staging``), and only when every notebook has succeeded are the staged files moved into place
+(one atomic rename per file).  An interrupted or failing run leaves the previous figures and tables intact;
+the next run starts a fresh staging copy.
 """
 from __future__ import annotations
 
 import html
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,7 +153,8 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
                 raise ValueError(f"unknown notebook {key!r}; available: {sorted(known)}")
             chosen.append(nb)
         specs = chosen
-    params = {"QUICK": quick, "OUTPUT_ROOT": str(output_root)}
+    staging = _start_staging(output_root, reports_dir / ".staging")
+    params = {"QUICK": quick, "OUTPUT_ROOT": str(staging)}
     params.update(extra_parameters or {})
     timeout = CELL_TIMEOUT_QUICK if quick else CELL_TIMEOUT_FULL
     done = []
@@ -160,4 +168,32 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
         done.append((nb, elapsed))
         if verbose:
             print(f"[reproduce] {nb.name} done in {elapsed:.1f} s", flush=True)
+    _commit_staging(staging, output_root)
     return write_index(reports_dir, done, quick)
+
+
+OUTPUT_FOLDERS = ("figures", "results")
+
+
+def _start_staging(output_root: Path, staging: Path) -> Path:
+    """A fresh copy of ``output_root``'s figures/ and results/ for the notebooks to write into."""
+    if staging.exists():
+        shutil.rmtree(staging)
+    for folder in OUTPUT_FOLDERS:
+        src = Path(output_root) / folder
+        if src.exists():
+            shutil.copytree(src, staging / folder)
+        else:
+            (staging / folder).mkdir(parents=True)
+    return staging
+
+
+def _commit_staging(staging: Path, output_root: Path) -> None:
+    """Move every staged file into ``output_root`` (atomic rename per file), then drop the staging copy."""
+    for folder in OUTPUT_FOLDERS:
+        for src in sorted((staging / folder).rglob("*")):
+            if src.is_file():
+                dst = Path(output_root) / src.relative_to(staging)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+    shutil.rmtree(staging)

@@ -89,3 +89,33 @@ def test_quick_reruns_are_byte_identical(quick_run, tmp_path):
             assert a.read_bytes() == b.read_bytes(), f"{sub}/{a.name} differs between two runs"
             compared += 1
     assert compared >= 20
+
+
+def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypatch):
+    """A failing notebook must not touch the existing figures/ and results/."""
+    import quadlib.pipeline as pipeline
+    (tmp_path / "results").mkdir()
+    (tmp_path / "figures").mkdir()
+    previous = tmp_path / "results" / "table_4_2_model.json"
+    previous.write_text('{"old": true}\n')
+
+    def fail_on_second(name, params, reports_dir, timeout):
+        # the first notebook writes into the staging folder, the second one "crashes"
+        if name == "01_quadrotor_model":
+            (pipeline.Path(params["OUTPUT_ROOT"]) / "results" / "table_4_2_model.json").write_text('{"new": true}\n')
+            target = reports_dir / f"{name}.ipynb"
+            import nbformat
+            nbformat.write(nbformat.v4.new_notebook(), str(target))
+            return target
+        raise pipeline.NotebookExecutionError(f"notebook {name}: cell 3 failed")
+
+    monkeypatch.setattr(pipeline, "execute_notebook", fail_on_second)
+    with pytest.raises(pipeline.NotebookExecutionError):
+        pipeline.reproduce(quick=True, only=["01", "02"], output_root=tmp_path, reports_dir=tmp_path / "reports",
+                           verbose=False)
+    assert previous.read_text() == '{"old": true}\n'
+    # and a successful run moves the staged files into place
+    monkeypatch.setattr(pipeline, "execute_notebook", fail_on_second)
+    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False)
+    assert previous.read_text() == '{"new": true}\n'
+    assert not (tmp_path / "reports" / ".staging").exists()
