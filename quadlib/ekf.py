@@ -46,7 +46,8 @@ from quadlib._validate import finite_array, non_negative, positive, positive_int
 from quadlib.model import (MEASURED_STATES, N_INPUTS, N_STATES, STATE_NAMES, THETA_SINGULAR,
                            SingularityError, State, casadi_dynamics, discrete_dynamics, h_mes,
                            measurement_matrix)
-from quadlib.noise import NoiseModel, Z_PSI, wrap_to_pi
+from quadlib.model import wrap_to_pi
+from quadlib.noise import NoiseModel, Z_PSI
 from quadlib.params import QuadParams
 
 N_MEAS = len(MEASURED_STATES)

@@ -43,8 +43,7 @@ from enum import IntEnum
 import numpy as np
 
 from quadlib._validate import finite_array, finite_scalar, non_negative, positive
-from quadlib.model import N_STATES, State, euler_rates
-from quadlib.pd import wrap_angle
+from quadlib.model import N_STATES, State, euler_rates, wrap_to_pi
 
 
 class FormationErrorIndex(IntEnum):
@@ -123,7 +122,7 @@ def formation_error(x_leader, x_follower, offset, yaw_offset=0.0) -> np.ndarray:
     lam = relative_position(x_leader, x_follower)
     lam_d = np.asarray(offset, float)
     xl, xf = np.asarray(x_leader, float), np.asarray(x_follower, float)
-    e_psi = wrap_angle(xf[..., State.PSI] - xl[..., State.PSI] - np.asarray(yaw_offset, float))
+    e_psi = wrap_to_pi(xf[..., State.PSI] - xl[..., State.PSI] - np.asarray(yaw_offset, float))
     return np.concatenate([lam_d - lam, e_psi[..., None]], axis=-1)
 
 

@@ -46,7 +46,7 @@ import control
 import numpy as np
 
 from quadlib._validate import finite_scalar, positive
-from quadlib.model import N_STATES, STATE_NAMES, State
+from quadlib.model import N_STATES, STATE_NAMES, State, wrap_to_pi
 
 #: Threshold of T_r(5%): the error band is 5 % of the peak error.
 SETTLING_THRESHOLD = 0.05
@@ -58,12 +58,6 @@ ANGLE_STATES = (State.PHI, State.THETA, State.PSI)
 ANGLE_SCALE = math.pi
 #: Relative tolerance on time comparisons [-] (sample times are k * dt in floating point).
 _T_EPS = 1e-9
-
-
-def wrap_to_pi(a):
-    """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit)."""
-    a = np.asarray(a, dtype=float)
-    return np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
 
 
 # --- validation -----------------------------------------------------------------------------------------

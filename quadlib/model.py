@@ -239,6 +239,12 @@ def euler_rate_matrix_inverse(phi: float, theta: float) -> np.ndarray:
     ])
 
 
+def wrap_to_pi(a):
+    """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit)."""
+    a = np.asarray(a, dtype=float)
+    return np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
+
+
 def euler_rates(x: np.ndarray) -> np.ndarray:
     """Euler-angle rates [phi', theta', psi'] of state(s) ``x`` (..., 12), eq. (3.19), taken from (3.30)."""
     phi, theta = x[..., State.PHI], x[..., State.THETA]

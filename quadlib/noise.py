@@ -49,7 +49,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from quadlib._validate import finite_array, non_negative, positive
-from quadlib.model import MEASURED_STATES, N_STATES, State, h_mes
+from quadlib.model import MEASURED_STATES, N_STATES, State, h_mes, wrap_to_pi
 
 #: Velocity states that receive the random accelerations.
 VELOCITY_STATES = (State.XDOT, State.YDOT, State.ZDOT)
@@ -57,12 +57,6 @@ VELOCITY_STATES = (State.XDOT, State.YDOT, State.ZDOT)
 RATE_STATES = (State.P, State.Q, State.R)
 #: Position of psi inside the measurement vector of (3.29).
 Z_PSI = MEASURED_STATES.index(State.PSI)
-
-
-def wrap_to_pi(a):
-    """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit)."""
-    a = np.asarray(a, dtype=float)
-    return np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
 
 
 def _check_rng(rng) -> np.random.Generator:

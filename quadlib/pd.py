@@ -23,7 +23,7 @@ from dataclasses import astuple, dataclass, fields
 import numpy as np
 
 from quadlib._validate import finite_array, non_negative, positive
-from quadlib.model import Input, State, euler_rates
+from quadlib.model import State, euler_rates, wrap_to_pi
 from quadlib.params import InputLimits, QuadParams
 from quadlib.reference import Helix
 
@@ -81,11 +81,6 @@ class PDGains:
         if t[0] != t[2] or t[1] != t[3] or t[6] != t[8] or t[7] != t[9]:
             raise ValueError(f"theta must satisfy kPx = kPy, kDx = kDy, kPphi = kPtheta, kDphi = kDtheta; got {t}")
         return cls(t[0], t[1], t[4], t[5], t[6], t[7], t[10], t[11])
-
-
-def wrap_angle(a):
-    """Wrap an angle difference to (-pi, pi] [rad]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
 class CascadePD:
@@ -161,7 +156,7 @@ class CascadePD:
         de_z = ref[State.ZDOT] - x[..., State.ZDOT]
         tilt = np.cos(x[..., State.PHI]) * np.cos(x[..., State.THETA])
         u1 = (p.m * p.g + kp_z * e_z + kd_z * de_z) / tilt          # (4.10)
-        e_psi = wrap_angle(ref[State.PSI] - psi)                    # (4.13)
+        e_psi = wrap_to_pi(ref[State.PSI] - psi)                    # (4.13)
         de_psi = -psi_dot                                           # psi_ref is piecewise constant
         u4 = kp_psi * e_psi + kd_psi * de_psi                       # (4.12)
 
