@@ -60,3 +60,41 @@ def test_pd_output_always_within_saturations(state, t):
     lim = InputLimits()
     u = CascadePD(PDGains.thesis_table_4_3(), chapter4_reference(), 0.01, PARAMS, lim)(t, x)
     assert np.all(u >= lim.u_min) and np.all(u <= lim.u_max) and np.all(np.isfinite(u))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), steps=st.integers(5, 40))
+def test_ekf_covariance_stays_symmetric_positive_definite(seed, steps):
+    """Random admissible inputs and noisy measurements: P stays symmetric positive definite (Joseph form)."""
+    from quadlib.ekf import EKF, EKFSettings
+    from quadlib.noise import NoiseModel
+    from quadlib.model import plant_step
+    rng = np.random.default_rng(seed)
+    lim, noise = InputLimits(), NoiseModel()
+    x = hover_state()
+    ekf = EKF(EKFSettings.thesis_4_79(0.01), PARAMS, x0=x)
+    for _ in range(steps):
+        u = hover_input(PARAMS) + rng.normal(0, [0.05, 0.01, 0.01, 0.01])
+        u = np.clip(u, lim.u_min, lim.u_max)
+        x = plant_step(x, u, 0.01, PARAMS)
+        ekf.predict(u)
+        ekf.update(noise.measure(x, rng))
+        assert np.array_equal(ekf.P, ekf.P.T)
+        assert np.linalg.eigvalsh(ekf.P).min() > 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(e=st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3), vl=st.lists(st.floats(-1, 1), min_size=2, max_size=2),
+       psidot=st.floats(-0.5, 0.5))
+def test_lyapunov_controller_makes_vdot_negative(e, vl, psidot):
+    """With v = v_ref of (5.25), de/dt = A + B v_ref = -K e, so dV/dt = -e^T K e < 0 (5.29)."""
+    from quadlib.formation import error_model, formation_velocity
+    e = np.array(e)
+    offset = np.array([-2.0, -2.0])
+    K = np.array([1.0, 1.0, 1.0])
+    v = formation_velocity(e, offset, np.array(vl), psidot, K, 0.0)
+    A, B = error_model(e, offset, np.array(vl), psidot, 0.0)
+    edot = A + B @ v
+    assert np.allclose(edot, -K * e, atol=1e-9)
+    if np.linalg.norm(e) > 1e-6:  # (below that e^T K e underflows)
+        assert e @ edot < 0
