@@ -23,6 +23,11 @@ Random numbers: ONE ``numpy.random.default_rng(seed)`` per run, from which one i
 agent (leader first, then the followers in order) is spawned with ``Generator.spawn``; an agent's
 measurement and process noise are drawn from its own stream only.
 
+Faults (:mod:`quadlib.faults`, ``FormationScenario.faults``) act inside this loop, per agent: measurement
+faults on z before the EKF update (step 1), a :class:`quadlib.faults.PredictionLoss` replaces P_{L,X}(k) by the
+naive prediction for the NMPC followers it hits (step 3), actuator faults sit between each agent's command and
+its plant (step 4; the EKFs predict with the commands).  They draw no random numbers.
+
 Choices (documented here, surfaced in the report): all agents share one control period ``dt`` (NMPC and EKF
 settings must use the same ``dt``); every EKF starts at its agent's true initial state (the thesis's
 P_0 = 0.001 I says the initial state is known); in ``'prediction'`` mode the first row of P_{L,X}(k) is
@@ -43,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from quadlib._validate import finite_array, non_negative, positive
+from quadlib.faults import FaultSchedule
 from quadlib.follower import FollowerPD, FollowerPDGains
 from quadlib.formation import (FormationGeometry, desired_position, follower_reference_horizon,
                                formation_error, naive_leader_prediction, relative_position)
@@ -127,6 +133,9 @@ class FormationScenario:
     reference : the leader's reference (``states(t)``); ``None`` -> section 5.3 helix with psi = 0
     seed : seed of the run's single ``numpy.random.Generator``
     record_horizons : keep every NMPC agent's predicted states and reference horizon at every step
+    faults : :class:`quadlib.faults.FaultSchedule` (or an iterable of faults) naming the agents they hit;
+        measurement faults need ``estimator=True``; a ``PredictionLoss`` needs NMPC followers in
+        ``'prediction'`` mode
     """
 
     leader: AgentSpec
@@ -148,6 +157,7 @@ class FormationScenario:
     reference: Any = None
     seed: int = 0
     record_horizons: bool = True
+    faults: Any = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.leader, AgentSpec):
@@ -236,6 +246,16 @@ class FormationScenario:
                 raise ValueError(f"FormationScenario.follower_nmpc.horizon={self.follower_nmpc.horizon} exceeds the "
                                  f"leader's horizon {self.nmpc.horizon}: the leader's prediction P_L,X(k) is too "
                                  f"short for the 'prediction' reference mode")
+        object.__setattr__(self, "faults", FaultSchedule.coerce(self.faults))
+        self.faults.check(t_final, dt, agents=names, prediction_followers=self.prediction_followers,
+                          followers=[a.name for a in followers], estimator=bool(self.estimator))
+
+    @property
+    def prediction_followers(self) -> tuple:
+        """Names of the followers whose reference horizon is built from the leader's prediction P_{L,X}(k)."""
+        if self.follower_reference != "prediction":
+            return ()
+        return tuple(a.name for a in self.followers if a.controller == "nmpc")
 
     @property
     def agents(self) -> tuple:
@@ -300,6 +320,7 @@ class FormationScenario:
             "follower_gains": self.follower_gains.as_array().tolist(), "limits": asdict(self.limits),
             "reference": repr(self.reference), "seed": int(self.seed),
             "record_horizons": bool(self.record_horizons),
+            "faults": self.faults.describe(),
         }
 
 
@@ -322,7 +343,7 @@ def _jsonable(v):
 #: Array fields of :class:`FormationResult` that are always present, then the optional ones.
 _REQUIRED = ("t", "x", "u", "x_ref", "v_ref", "formation_error", "relative_position", "distances",
              "solve_time", "solve_iterations", "solve_cost", "solve_success")
-_OPTIONAL = ("x_hat", "P_diag", "z", "formation_error_est", "predictions", "reference_horizons")
+_OPTIONAL = ("x_hat", "P_diag", "z", "formation_error_est", "predictions", "reference_horizons", "u_command")
 
 
 @dataclass
@@ -332,7 +353,9 @@ class FormationResult:
     Arrays (``K`` control periods)
     ------------------------------
     t : (K+1,) sample times [s]
-    x : (K+1, n, 12) true states;  u : (K, n, 4) applied inputs
+    x : (K+1, n, 12) true states;  u : (K, n, 4) inputs applied to the plants
+    u_command : (K, n, 4) the controllers' commands when the run has actuator faults (else ``None``; then
+        they equal ``u``)
     x_ref : (K+1, n, 12) each agent's reference at t_k (leader: its trajectory; follower: row 0 of its
         reference horizon, positions (5.64), velocities (5.25)/(5.63))
     v_ref : (K+1, n_f, 3) formation-controller output v_i^ref = [v_x, v_y (follower body frame), psi'] (5.25)
@@ -348,7 +371,11 @@ class FormationResult:
     solve_time [s], solve_iterations, solve_cost : (K, n) NMPC statistics (NaN for PD agents)
     solve_success : (K, n) int8: 1 solved, 0 solver failure, -1 (``NOT_NMPC``) agent without NMPC
 
-    counters : per agent name, event counts (EKF, NMPC statuses);  meta : the scenario description (JSON)
+    fault_flags : per fault kind of the run's schedule, a boolean (K+1, n) array: that fault is active on
+        agent i at t_k (:mod:`quadlib.faults`)
+
+    counters : per agent name, event counts (EKF, NMPC statuses, the ``fault_*`` counters);  meta : the
+    scenario description (JSON)
     """
 
     t: np.ndarray
@@ -369,8 +396,18 @@ class FormationResult:
     formation_error_est: np.ndarray | None = None
     predictions: np.ndarray | None = None
     reference_horizons: np.ndarray | None = None
+    u_command: np.ndarray | None = None
     counters: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    fault_flags: dict = field(default_factory=dict)
+
+    @property
+    def fault_active(self) -> np.ndarray:
+        """Boolean (K+1, n): some fault is active on agent i at t_k."""
+        active = np.zeros(self.x.shape[:2], dtype=bool)
+        for flags in self.fault_flags.values():
+            active |= flags
+        return active
 
     # --- convenience views ----------------------------------------------------------------------------
     @property
@@ -415,9 +452,12 @@ class FormationResult:
         meta = {"agent": self.agent_names[i], "controller": self.meta["controllers"][i],
                 "dt": self.meta["dt"], "t_final": self.meta["t_final"], "n_steps": self.meta["n_steps"]}
         pick = lambda a: None if a is None else a[:, i]  # noqa: E731
+        if self.u_command is not None:
+            info["u_command"] = self.u_command[:, i]
         return Result(t=self.t, x=self.x[:, i], u=self.u[:, i], x_ref=self.x_ref[:, i], x_hat=pick(self.x_hat),
                       P_diag=pick(self.P_diag), z=pick(self.z), info=info,
-                      counters=dict(self.counters.get(self.agent_names[i], {})), meta=meta)
+                      counters=dict(self.counters.get(self.agent_names[i], {})), meta=meta,
+                      fault_flags={k: v[:, i] for k, v in self.fault_flags.items()})
 
     # --- persistence ----------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
@@ -425,6 +465,7 @@ class FormationResult:
         path = Path(path)
         arrays = {name: getattr(self, name) for name in _REQUIRED}
         arrays.update({name: getattr(self, name) for name in _OPTIONAL if getattr(self, name) is not None})
+        arrays.update({f"fault__{k}": v for k, v in self.fault_flags.items()})
         arrays["_json"] = np.array(json.dumps({"counters": self.counters, "meta": self.meta}, sort_keys=True))
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
@@ -444,7 +485,8 @@ class FormationResult:
             extra = json.loads(str(data["_json"]))
             kw = {name: data[name] for name in _REQUIRED}
             kw.update({name: (data[name] if name in data.files else None) for name in _OPTIONAL})
-        return cls(**kw, counters=extra["counters"], meta=extra["meta"])
+            fault_flags = {k[7:]: data[k] for k in data.files if k.startswith("fault__")}
+        return cls(**kw, counters=extra["counters"], meta=extra["meta"], fault_flags=fault_flags)
 
 
 # --- the engine ------------------------------------------------------------------------------------------
@@ -479,6 +521,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     offsets, yaw_offsets, K = geo.offsets_array, geo.yaw_offsets_array, geo.K_array
 
     streams = np.random.default_rng(sc.seed).spawn(n)              # one child stream per agent
+    prediction_followers = sc.prediction_followers
+    injectors = [sc.faults.injector(dt, n_steps, a.name, a.name in prediction_followers) for a in agents]
     ekfs = None
     if sc.estimator:
         from quadlib.ekf import EKF
@@ -533,7 +577,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         """Steps 1: measure, fuse; return the feedback states (n, 12)."""
         if sc.noise is not None:
             for i in range(n):
-                zs[k, i] = sc.noise.measure(x[i], streams[i])
+                zs[k, i] = injectors[i].measure(k, sc.noise.measure(x[i], streams[i]))
                 if ekfs:
                     ekfs[i].update(zs[k, i])
         if ekfs:
@@ -563,6 +607,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     for c in follower_ctrl:
         if isinstance(c, FollowerPD):
             c.reset()
+    u_cmd = np.empty((n_steps, n, N_INPUTS)) if sc.faults.has_actuator_faults else None
     x = np.array([a.x0 for a in agents], dtype=float)
     xs[0] = x
     wall0 = time.perf_counter()
@@ -596,7 +641,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
                                                K[j], yaw_offsets[j])
                 u[i] = ctrl(x_fb[i], h.v_body[0], h.states[0, State.Z], h.states[0, State.ZDOT])   # (5.30)-(5.41)
             else:
-                pred = (leader_prediction[:horizons[i] + 1] if sc.follower_reference == "prediction"
+                use_prediction = sc.follower_reference == "prediction" and not injectors[i].prediction_lost(k)
+                pred = (leader_prediction[:horizons[i] + 1] if use_prediction
                         else naive_leader_prediction(x_fb[0], horizons[i]))       # (5.60) or naive
                 h = follower_reference_horizon(pred, x_fb[i], offsets[j], dt, K[j], yaw_offsets[j])  # (5.61)-(5.64)
                 sol = ctrl.solve(x_fb[i], h.states)
@@ -605,8 +651,10 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
             x_ref[k, i], v_ref[k, j], e_est[k, j] = h.states[0], h.v_body[0], h.errors[0]
 
         # 4. plants (identical agents: one batched call), process noise, EKF predictions
-        us[k] = u
-        x = plant_step(x, u, dt, params, substeps)
+        us[k] = [injectors[i].actuate(k, u[i]) for i in range(n)]           # actuator faults
+        if u_cmd is not None:
+            u_cmd[k] = u
+        x = plant_step(x, us[k], dt, params, substeps)
         if sc.noise is not None:
             x = np.array([sc.noise.disturb(x[i], dt, streams[i]) for i in range(n)])
         xs[k + 1] = x
@@ -631,6 +679,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     if ekfs:
         for i, a in enumerate(agents):
             counters[a.name].update(ekfs[i].counters)
+    for i, a in enumerate(agents):
+        counters[a.name].update(injectors[i].counters)
     if leader_nmpc is not None:
         counters[agents[0].name].update(leader_nmpc.nmpc.counters)
     for j, ctrl in enumerate(follower_ctrl):
@@ -642,7 +692,10 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         distances=distances, solve_time=solve_time, solve_iterations=solve_iter, solve_cost=solve_cost,
         solve_success=solve_ok, x_hat=x_hat, P_diag=P_diag, z=zs,
         formation_error_est=e_est if ekfs else None, predictions=preds, reference_horizons=ref_h,
-        counters=counters, meta=sc.describe())
+        u_command=u_cmd, counters=counters, meta=sc.describe(),
+        fault_flags={kind: np.stack([inj.flags.get(kind, np.zeros(n_steps + 1, dtype=bool)) for inj in injectors],
+                                    axis=1)
+                     for kind in sorted({kind for inj in injectors for kind in inj.flags})})
     result.wall_time_s = time.perf_counter() - wall0
     return result
 

@@ -11,6 +11,10 @@ Per control period ``k`` (time ``t_k = k dt``):
 2. the controller sees the estimate (or the true state) and returns ``u_k``;
 3. the plant moves to ``x_{k+1}`` (plus process noise when a noise model is given);
 4. the estimator predicts with ``u_k`` (``estimator.predict``).
+
+Faults (:mod:`quadlib.faults`, ``faults=``) act inside this loop: measurement faults on ``z_k`` before the
+update, actuator faults between the command ``u_k`` and the plant (the estimator still predicts with the
+command: it does not know about the fault).
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from quadlib._validate import finite_array, positive, positive_int
+from quadlib.faults import FaultSchedule
 from quadlib.model import N_INPUTS, N_STATES, plant_step, plant_substeps
 from quadlib.params import QuadParams
 
@@ -37,10 +42,13 @@ class Result:
     """Everything a closed-loop run produced; saved and reloaded without re-simulating.
 
     Shapes (``K`` control periods, optional batch ``B``): ``t`` (K+1,), ``x`` (K+1, [B,] 12) true state,
-    ``u`` (K, [B,] 4) applied inputs, ``x_ref`` (K+1, 12) reference, ``x_hat``/``P_diag`` (K+1, 12)
+    ``u`` (K, [B,] 4) inputs applied to the plant (with actuator faults the controller's commands are in
+    ``info["u_command"]``), ``x_ref`` (K+1, 12) reference, ``x_hat``/``P_diag`` (K+1, 12)
     estimate and its variances (EKF runs), ``z`` (K+1, 6) measurements, ``info`` per-step controller data
     (e.g. NMPC solve times), ``signals`` per-step controller internals (e.g. PD errors), ``counters``
-    event counts, ``meta`` a JSON-able description of the run.
+    event counts (controller, estimator and the ``fault_*`` counters of :mod:`quadlib.faults`), ``meta`` a
+    JSON-able description of the run, ``fault_flags`` per fault kind of the run's schedule a boolean (K+1,)
+    array, True at the samples where that fault is active.
     """
 
     t: np.ndarray
@@ -54,6 +62,15 @@ class Result:
     signals: dict[str, np.ndarray] = field(default_factory=dict)
     counters: dict[str, int] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    fault_flags: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def fault_active(self) -> np.ndarray:
+        """Boolean (K+1,): some fault is active at t_k (all False for a fault-free run)."""
+        active = np.zeros(self.t.shape, dtype=bool)
+        for flags in self.fault_flags.values():
+            active |= flags
+        return active
 
     @property
     def x_feedback(self) -> np.ndarray:
@@ -69,6 +86,7 @@ class Result:
                 arrays[name] = getattr(self, name)
         arrays.update({f"info__{k}": v for k, v in self.info.items()})
         arrays.update({f"signals__{k}": v for k, v in self.signals.items()})
+        arrays.update({f"fault__{k}": v for k, v in self.fault_flags.items()})
         arrays["_json"] = np.array(json.dumps({"counters": self.counters, "meta": self.meta}, sort_keys=True))
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
@@ -85,13 +103,15 @@ class Result:
                 kw[name] = data[name] if name in data else None
             info = {k[6:]: data[k] for k in data.files if k.startswith("info__")}
             signals = {k[9:]: data[k] for k in data.files if k.startswith("signals__")}
-        return cls(**kw, info=info, signals=signals, counters=extra["counters"], meta=extra["meta"])
+            fault_flags = {k[7:]: data[k] for k in data.files if k.startswith("fault__")}
+        return cls(**kw, info=info, signals=signals, counters=extra["counters"], meta=extra["meta"],
+                   fault_flags=fault_flags)
 
 
 def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: float,
                     params: QuadParams = QuadParams(), substeps: int | None = None, estimator=None, noise=None,
                     rng: np.random.Generator | None = None, record_signals: bool = False,
-                    meta: dict | None = None) -> Result:
+                    meta: dict | None = None, faults=None) -> Result:
     """Simulate ``controller`` on the plant from ``x0`` for ``t_final`` seconds with control period ``dt``.
 
     Parameters
@@ -103,6 +123,9 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     estimator : optional filter with ``x``, ``P``, ``predict(u)``, ``update(z)`` (needs ``noise``)
     noise : optional noise model with ``measure(x, rng) -> z`` and ``disturb(x, dt, rng) -> x``
     rng : the run's seeded generator (required when ``noise`` is given)
+    faults : optional :class:`quadlib.faults.FaultSchedule` (or iterable of faults, all with ``agent=None``);
+        measurement faults need ``estimator`` and ``noise``.  The flags go to ``Result.fault_flags``, the
+        counts to ``Result.counters`` (the ``fault_*`` counters are reported, zero, in every run)
     """
     t_final = positive("t_final", t_final)
     dt = positive("dt", dt)
@@ -117,6 +140,9 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     n_steps = int(round(t_final / dt))
     if n_steps < 1:
         raise ValueError(f"t_final={t_final} must be at least one control period dt={dt}")
+    schedule = FaultSchedule.coerce(faults)
+    schedule.check(t_final, dt, estimator=estimator is not None and noise is not None)
+    injector = schedule.injector(dt, n_steps)
 
     t = dt * np.arange(n_steps + 1)
     xs = np.empty((n_steps + 1,) + x.shape)
@@ -136,7 +162,7 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     for k in range(n_steps):
         x_fb = x
         if noise is not None:
-            z = noise.measure(x, rng)
+            z = injector.measure(k, noise.measure(x, rng))
             zs[k] = z
             if estimator is not None:
                 estimator.update(z)
@@ -144,13 +170,15 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
             x_hat[k], P_diag[k] = estimator.x, np.diag(estimator.P)
             x_fb = estimator.x.copy()
         u = controller(t[k], x_fb)
-        us[k] = u
+        us[k] = injector.actuate(k, u)
+        if schedule.has_actuator_faults:
+            info.setdefault("u_command", []).append(np.array(u, dtype=float))
         for key, val in getattr(controller, "last_info", {}).items():
             info.setdefault(key, []).append(val)
         if record_signals:
             for key, val in controller.signals.items():
                 signals.setdefault(key, []).append(val)
-        x = plant_step(x, u, dt, params, substeps)
+        x = plant_step(x, us[k], dt, params, substeps)
         if noise is not None:
             x = noise.disturb(x, dt, rng)
         xs[k + 1] = x
@@ -158,7 +186,7 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
             estimator.predict(u)
 
     if noise is not None:
-        zs[n_steps] = noise.measure(x, rng)
+        zs[n_steps] = injector.measure(n_steps, noise.measure(x, rng))
         if estimator is not None:
             estimator.update(zs[n_steps])
     if estimator is not None:
@@ -166,12 +194,15 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
 
     counters = dict(getattr(controller, "counters", {}))
     counters.update(getattr(estimator, "counters", {}) if estimator is not None else {})
+    counters.update(injector.counters)
     run_meta = {"dt": dt, "t_final": t_final, "substeps": substeps, "n_steps": n_steps}
+    if len(schedule):
+        run_meta["faults"] = schedule.describe()
     run_meta.update(meta or {})
     result = Result(t=t, x=xs, u=us, x_ref=reference.states(t), x_hat=x_hat, P_diag=P_diag, z=zs,
                     info={k: np.asarray(v) for k, v in info.items()},
                     signals={k: np.asarray(v) for k, v in signals.items()},
-                    counters=counters, meta=run_meta)
+                    counters=counters, meta=run_meta, fault_flags=dict(injector.flags))
     # wall time is kept out of ``meta`` (which must be deterministic) and attached as an attribute
     result.wall_time_s = time.perf_counter() - wall0
     return result
