@@ -49,7 +49,8 @@ MEASUREMENT_CHANNELS = {"gps": (0, 1, 2), "ahrs": (3, 4, 5)}
 MEASUREMENT_COMPONENTS = tuple(STATE_NAMES[s] for s in MEASURED_STATES)
 #: Fault kinds: keys of the per-sample flags ``fault_flags`` of a result.
 FAULT_KINDS = ("gps_dropout", "ahrs_dropout", "spike", "thrust_loss", "stuck_actuator", "prediction_loss")
-#: Counter names every run summary reports (zero when nothing happened).
+#: Counter names the summary of every run with a (non-empty) fault schedule reports, per agent (zero when
+#: nothing happened); runs without faults leave them out (their summaries are unchanged).
 FAULT_COUNTERS = ("fault_gps_dropout_samples", "fault_ahrs_dropout_samples", "fault_spikes_injected",
                   "fault_thrust_loss_steps", "fault_stuck_actuator_steps", "fault_prediction_loss_steps")
 _TOL = 1e-6   # tolerance, in samples, of the time -> sample-index conversion

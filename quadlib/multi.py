@@ -299,7 +299,7 @@ class FormationScenario:
             if is_dataclass(obj):
                 return {f.name: _jsonable(getattr(obj, f.name)) for f in fields(obj)}
             return repr(obj)
-        return {
+        out = {
             "agents": [a.name for a in self.agents],
             "controllers": [a.controller for a in self.agents],
             "x0": [list(a.x0) for a in self.agents],
@@ -320,8 +320,10 @@ class FormationScenario:
             "follower_gains": self.follower_gains.as_array().tolist(), "limits": asdict(self.limits),
             "reference": repr(self.reference), "seed": int(self.seed),
             "record_horizons": bool(self.record_horizons),
-            "faults": self.faults.describe(),
         }
+        if len(self.faults):                       # fault-free descriptions are unchanged
+            out["faults"] = self.faults.describe()
+        return out
 
 
 def _jsonable(v):
@@ -679,8 +681,9 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     if ekfs:
         for i, a in enumerate(agents):
             counters[a.name].update(ekfs[i].counters)
-    for i, a in enumerate(agents):
-        counters[a.name].update(injectors[i].counters)
+    if len(sc.faults):                                              # every agent reports all fault counters
+        for i, a in enumerate(agents):
+            counters[a.name].update(injectors[i].counters)
     if leader_nmpc is not None:
         counters[agents[0].name].update(leader_nmpc.nmpc.counters)
     for j, ctrl in enumerate(follower_ctrl):

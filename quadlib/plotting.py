@@ -305,3 +305,35 @@ def formation_animation(fr, frames: int = 80, interval_ms: int = 80):
     html = anim.to_jshtml()
     plt.close(fig)
     return html
+
+
+# --- faults ------------------------------------------------------------------------------------------------
+
+def mark_faults(target, t, flags, label: str | None = "fault", color: str = "C3", alpha: float = 0.15) -> list:
+    """Shade the intervals where ``flags`` is set on an existing figure.
+
+    ``target`` : a Matplotlib ``Axes``, an array/list of them, or a ``Figure`` (all its 2-D axes; 3-D axes are
+    skipped).  ``t`` : (K+1,) sample times [s]; ``flags`` : (K+1,) booleans on that grid (e.g.
+    ``result.fault_flags['gps_dropout']``, or a column of a formation result's flags), a flag at t_k shading
+    [t_k, t_{k+1}) (:func:`quadlib.faults.fault_intervals`).  ``label`` goes on the first span of each axes
+    (for its legend).  Returns the created patches (empty if no flag is set).
+    """
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from quadlib.faults import fault_intervals
+
+    if isinstance(target, Figure):
+        axes = [ax for ax in target.axes if ax.name != "3d"]
+    elif isinstance(target, Axes):
+        axes = [target]
+    else:
+        axes = list(np.ravel(target))
+        if not all(isinstance(ax, Axes) for ax in axes):
+            raise ValueError(f"target must be an Axes, a sequence of Axes or a Figure, got {type(target).__name__}")
+    intervals = fault_intervals(t, flags)
+    patches = []
+    for ax in axes:
+        for n, (a, b) in enumerate(intervals):
+            patches.append(ax.axvspan(a, b, color=color, alpha=alpha, lw=0, label=label if n == 0 else None))
+    return patches

@@ -125,7 +125,7 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     rng : the run's seeded generator (required when ``noise`` is given)
     faults : optional :class:`quadlib.faults.FaultSchedule` (or iterable of faults, all with ``agent=None``);
         measurement faults need ``estimator`` and ``noise``.  The flags go to ``Result.fault_flags``, the
-        counts to ``Result.counters`` (the ``fault_*`` counters are reported, zero, in every run)
+        counts to ``Result.counters`` (all ``fault_*`` counters, zeros included, whenever ``faults`` is non-empty)
     """
     t_final = positive("t_final", t_final)
     dt = positive("dt", dt)
@@ -194,7 +194,8 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
 
     counters = dict(getattr(controller, "counters", {}))
     counters.update(getattr(estimator, "counters", {}) if estimator is not None else {})
-    counters.update(injector.counters)
+    if len(schedule):
+        counters.update(injector.counters)
     run_meta = {"dt": dt, "t_final": t_final, "substeps": substeps, "n_steps": n_steps}
     if len(schedule):
         run_meta["faults"] = schedule.describe()
