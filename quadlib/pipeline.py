@@ -49,7 +49,7 @@ NOTEBOOKS = (
                  _figs("4.15", "4.16", "4.17", "4.18"), ("table_4_4_leader_nmpc.json", "nmpc_timing.json")),
     NotebookSpec("04_ekf", "EKF-based PD and NMPC: Figures 4.10-4.14 and 4.19-4.23, Tables 4.5 and 4.6.",
                  _figs("4.10", "4.11", "4.12", "4.13", "4.14", "4.19", "4.20", "4.21", "4.22", "4.23",
-                       "nb04_pd_estimation", "nb04_nmpc_estimation"),
+                       "nb04_pd_estimation", "nb04_nmpc_estimation", "nb04_faults"),
                  ("table_4_5_full_state.json", "table_4_5_full_state.md", "table_4_6_ekf.json",
                   "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json")),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "

@@ -40,13 +40,16 @@ def _estimation(ekf: bool, dt: float, params: QuadParams, noise: NoiseModel | No
 
 def run_chapter4_pd(gains: PDGains, t_final: float, params: QuadParams = QuadParams(),
                     limits: InputLimits = InputLimits(), ekf: bool = False, noise: NoiseModel | None = None,
-                    seed: int = 0) -> Result:
-    """Cascade PD (control period ``PD_DT``) on the section-4.5 scenario, full-state or EKF-based."""
+                    seed: int = 0, faults=None) -> Result:
+    """Cascade PD (control period ``PD_DT``) on the section-4.5 scenario, full-state or EKF-based.
+
+    ``faults``: optional :class:`quadlib.faults.FaultSchedule` (measurement faults need ``ekf=True``).
+    """
     reference = chapter4_reference(params=params)
     controller = CascadePD(gains, reference, PD_DT, params, limits)
     estimator, noise, rng = _estimation(ekf, PD_DT, params, noise, seed)
     return run_closed_loop(controller, reference, chapter4_x0(), t_final, PD_DT, params,
-                           estimator=estimator, noise=noise, rng=rng, record_signals=True,
+                           estimator=estimator, noise=noise, rng=rng, record_signals=True, faults=faults,
                            meta={"controller": "PD", "ekf": ekf, "seed": seed, "gains": gains.as_array().tolist()})
 
 
