@@ -71,9 +71,15 @@ bounds), marks ``success=False, fallback=True`` and counts the event in :attr:`N
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import shutil
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -83,13 +89,16 @@ from quadlib._validate import finite_array, positive, positive_int, psd_matrix, 
 from quadlib.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
 from quadlib.params import InputLimits, QuadParams
 
-#: Solver backends and what each needs from the installed CasADi.
-BACKENDS = ("ipopt", "fatrop", "rti")
+#: Solver backends (see the module docstring).
+BACKENDS = ("ipopt", "fatrop", "rti", "sqp")
 INTEGRATORS = ("euler", "rk4")
 #: What the input weight R of (4.40) is measured from (see NMPCSettings.input_reference).
 INPUT_REFERENCES = ("zero", "hover")
-#: Structure-exploiting or sparse QP solvers usable by the RTI backend (CasADi ``conic`` plugins).
-RTI_QP_SOLVERS = ("hpipm", "osqp", "qrqp", "piqp", "proxqp")
+#: General sparse QP solvers (CasADi ``conic`` plugins) usable by the RTI/SQP backends.
+CONIC_QP_SOLVERS = ("hpipm", "osqp", "qrqp", "piqp", "proxqp")
+#: QP solvers of the RTI/SQP backends: ``'riccati'`` (:class:`RiccatiKernel`, structure-exploiting) or a
+#: general CasADi ``conic`` plugin.
+RTI_QP_SOLVERS = ("riccati",) + CONIC_QP_SOLVERS
 #: Thesis Table 4.4 weights, 12-entry reading of the printed diag(1,...,1,0) (see module docstring).
 Q_TABLE_4_4 = (1.0,) * 11 + (0.0,)
 R_TABLE_4_4 = (1.0, 1.0, 1.0, 1.0)
@@ -108,20 +117,13 @@ FATROP_WARM_OPTIONS = {"mu_init": 1e-5, "bound_push": 1e-4}
 
 
 def available_backends() -> tuple[str, ...]:
-    """Backends whose solver plugin is present in the installed CasADi."""
-    out = []
-    for b in BACKENDS:
-        if b == "rti":
-            if any(ca.has_conic(q) for q in RTI_QP_SOLVERS):
-                out.append(b)
-        elif ca.has_nlpsol(b):
-            out.append(b)
-    return tuple(out)
+    """Backends usable with the installed CasADi (RTI/SQP need no plugin: their Riccati QP is built here)."""
+    return tuple(b for b in BACKENDS if b in ("rti", "sqp") or ca.has_nlpsol(b))
 
 
 def available_rti_qp_solvers() -> tuple[str, ...]:
-    """QP solvers of :data:`RTI_QP_SOLVERS` present in the installed CasADi."""
-    return tuple(q for q in RTI_QP_SOLVERS if ca.has_conic(q))
+    """QP solvers of :data:`RTI_QP_SOLVERS` usable with the installed CasADi."""
+    return tuple(q for q in RTI_QP_SOLVERS if q == "riccati" or ca.has_conic(q))
 
 
 @dataclass(frozen=True)
@@ -138,16 +140,26 @@ class NMPCSettings:
     R : the 4 diagonal entries of the input weight of (4.40), [1/N^2, 1/(N m)^2 x3]; must be > 0
         (positive definite).  Table 4.4: ``diag(1,1,1,1)``.
     integrator : prediction model ``'euler'`` (thesis eq. 4.47) or ``'rk4'`` (one RK4 step per interval)
-    backend : ``'ipopt'`` (thesis), ``'fatrop'`` (same NLP, structure-exploiting) or ``'rti'``
-        (real-time iteration, one Gauss-Newton SQP step per control period)
+    backend : ``'ipopt'`` (thesis), ``'fatrop'`` (same NLP, structure-exploiting interior point),
+        ``'rti'`` (real-time iteration, one Gauss-Newton SQP step per control period) or ``'sqp'`` (the
+        same SQP iterated to convergence: exact-Hessian Newton steps, the exact NLP optimum)
     max_iter : iteration limit of the NLP solver (default 200; IPOPT's own default is 3000, but a
         real-time controller prefers a counted fallback to a long solve); for ``'rti'`` the limit of SQP
-        steps of the first (initialising) call, later calls take exactly one step
-    tol : convergence tolerance of the NLP solver (IPOPT ``tol``, FATROP ``tolerance``); for ``'rti'`` the
-        step-size tolerance ||dw||_inf that ends the initialising SQP iterations
+        steps of the first (initialising) call, later calls take exactly one step; for ``'sqp'`` the limit
+        of SQP steps of every call
+    tol : convergence tolerance of the NLP solver (IPOPT ``tol``, FATROP ``tolerance``); for ``'rti'`` /
+        ``'sqp'`` the relative step-size tolerance ||dw||_inf <= tol (1 + ||w||_inf) that ends the SQP
+        iterations (initialising call of ``'rti'``, every call of ``'sqp'``)
     warm_start : initialise each solve from the previous plan shifted by one step (4.57)-(4.59), with
-        multipliers where the backend takes them; ``False`` solves every problem from the cold guess
-    rti_qp_solver : CasADi ``conic`` plugin that solves the RTI QP (only used by ``backend='rti'``)
+        multipliers (and, RTI/SQP, the active set) where the backend takes them; ``False`` solves every
+        problem from the cold guess
+    rti_qp_solver : QP solver of ``'rti'``/``'sqp'``: ``'riccati'`` (default; :class:`RiccatiKernel`,
+        Riccati recursion with an active set on the input bounds) or a CasADi ``conic`` plugin of
+        :data:`CONIC_QP_SOLVERS` (Gauss-Newton Hessian)
+    fallback_qp_solver : ``conic`` plugin that solves the QP when the Riccati solver cannot (a tilt bound
+        (4.62) is active, or the active set does not settle in :data:`AS_MAX_SOLVES` solves)
+    jit : C-compile the Riccati solver (once, cached, see :func:`compile_function`); without a compiler it
+        runs, slower, in CasADi's virtual machine with the same results
     input_reference : what the input term of (4.40) penalises: ``'zero'`` = ||U||_R^2 as printed (thesis;
         with the free end state it leaves a small constant altitude offset, see the module docstring), or
         ``'hover'`` = ||U - U_hover||_R^2 with U_hover = [m g, 0, 0, 0] (not in the thesis; removes it)
@@ -162,8 +174,10 @@ class NMPCSettings:
     max_iter: int = 200
     tol: float = 1e-8
     warm_start: bool = True
-    rti_qp_solver: str = "piqp"
+    rti_qp_solver: str = "riccati"
     input_reference: str = "zero"
+    fallback_qp_solver: str = "piqp"
+    jit: bool = True
 
     def __post_init__(self) -> None:
         positive("NMPCSettings.dt", self.dt)
@@ -189,9 +203,17 @@ class NMPCSettings:
         if self.input_reference not in INPUT_REFERENCES:
             raise ValueError(f"NMPCSettings.input_reference must be one of {list(INPUT_REFERENCES)}, "
                              f"got {self.input_reference!r}")
-        if self.backend == "rti" and not ca.has_conic(self.rti_qp_solver):
-            raise ValueError(f"NMPCSettings.rti_qp_solver={self.rti_qp_solver!r} is not available in the "
-                             f"installed CasADi; available: {list(available_rti_qp_solvers())}")
+        if self.fallback_qp_solver not in CONIC_QP_SOLVERS:
+            raise ValueError(f"NMPCSettings.fallback_qp_solver must be one of {list(CONIC_QP_SOLVERS)}, "
+                             f"got {self.fallback_qp_solver!r}")
+        if not isinstance(self.jit, bool):
+            raise ValueError(f"NMPCSettings.jit must be a bool, got {self.jit!r}")
+        if self.backend in ("rti", "sqp"):
+            for name in ("rti_qp_solver", "fallback_qp_solver"):
+                q = getattr(self, name)
+                if q != "riccati" and not ca.has_conic(q):
+                    raise ValueError(f"NMPCSettings.{name}={q!r} is not available in the installed CasADi; "
+                                     f"available: {list(available_rti_qp_solvers())}")
 
     @property
     def horizon_s(self) -> float:
@@ -438,14 +460,18 @@ class NMPC:
         else:
             self._build_rti()
         for solver in (self._solver_cold, self._solver_warm):
-            if solver is None or s.backend == "rti":
+            if solver is None or s.backend in ("rti", "sqp"):
                 continue
             for name, n in (("x0", lay.n_w), ("lbx", lay.n_w), ("ubx", lay.n_w), ("p", lay.n_p),
                             ("lbg", lay.n_g), ("ubg", lay.n_g), ("lam_x0", lay.n_w), ("lam_g0", lay.n_g)):
                 _check_size(f"{solver.name()} input {name}", (solver.numel_in(name),), (n,))
 
     def _build_rti(self) -> None:
-        """Gauss-Newton SQP pieces: constant cost Hessian, linear cost term, constraint linearisation."""
+        """SQP pieces: the Riccati QP kernel and/or the general sparse QP (Gauss-Newton Hessian).
+
+        The general QP (constant cost Hessian, linearised constraints) is always built: it is the QP of
+        ``rti_qp_solver`` when that is a ``conic`` plugin, and the fallback of the Riccati solver otherwise.
+        """
         s, lay = self.settings, self.layout
         w, p, g, f = self._w_sym, self._p_sym, self._g_sym, self._f_sym
         H = ca.hessian(f, w)[0]
@@ -456,12 +482,23 @@ class NMPC:
         J = ca.jacobian(g, w)
         self._rti_lin = ca.Function("rti_lin", [w, p], [g, J, c], ["w", "p"], ["g", "J", "c"])
         self._rti_H = H
+        conic = s.rti_qp_solver if s.rti_qp_solver != "riccati" else s.fallback_qp_solver
         qp_opts = dict(_COMMON_SOLVER_OPTIONS)
-        qp_opts.update(_rti_qp_options(s.rti_qp_solver, lay))
-        self._qp = ca.conic("nmpc_rti_qp", s.rti_qp_solver, {"h": H.sparsity(), "a": J.sparsity()}, qp_opts)
+        qp_opts.update(_rti_qp_options(conic, lay))
+        self._qp = ca.conic("nmpc_rti_qp", conic, {"h": H.sparsity(), "a": J.sparsity()}, qp_opts)
         self._solver_cold = self._qp
         _check_size("RTI QP h", (self._qp.size1_in("h"), self._qp.size2_in("h")), (lay.n_w, lay.n_w))
         _check_size("RTI QP a", (self._qp.size1_in("a"), self._qp.size2_in("a")), (lay.n_g, lay.n_w))
+        self.kernel: RiccatiKernel | None = None
+        if s.rti_qp_solver == "riccati":
+            exact = s.backend == "sqp"
+            self.kernel = RiccatiKernel(self.f_d, s.Q, s.R, self._input_reference(), s.horizon, exact, s.jit,
+                                        "nmpc_riccati_" + ("newton" if exact else "gn"))
+            N = s.horizon
+            self._u_lo = np.tile(self.limits.u_min, (N, 1))
+            self._u_hi = np.tile(self.limits.u_max, (N, 1))
+        #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps.
+        self.qp_stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0}
 
     # ---------------------------------------------------------------------------------------------
     # warm start bookkeeping
@@ -471,8 +508,12 @@ class NMPC:
         self._plan_w: np.ndarray | None = None      # last accepted (or shifted) plan, decision vector
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+        self._active: np.ndarray | None = None      # RTI/SQP: active input bounds (N, 4): -1 lower, +1 upper
+        self._costate: np.ndarray | None = None     # RTI/SQP: costates lambda_0..lambda_N (N+1, 12)
         for key in self.counters:
             self.counters[key] = 0
+        for key in getattr(self, "qp_stats", {}):
+            self.qp_stats[key] = 0
 
     def _shift_w(self, w: np.ndarray) -> np.ndarray:
         """Decision vector shifted by one stage, last state and control doubled, (4.57)-(4.59)."""
@@ -525,8 +566,11 @@ class NMPC:
         """Solve the NLP (4.53) for feedback state ``x0`` (12,) and reference ``x_ref`` (N+1, 12).
 
         ``x_ref`` row j is X^ref(k+j) of (4.38).  A non-finite ``x0`` is treated as a solver failure
-        (fallback, counted); a wrongly shaped or non-finite reference raises ``ValueError``.
+        (fallback, counted); a wrongly shaped or non-finite reference raises ``ValueError``.  The reported
+        ``solve_time`` is the wall time of this whole call (checks, warm start, solver, result), the same
+        measure for every backend.
         """
+        t_start = time.perf_counter()
         N = self.settings.horizon
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (N_STATES,):
@@ -537,13 +581,13 @@ class NMPC:
                              f"of (4.38), rows = time), got shape {x_ref.shape}")
         shifted = None if self._plan_w is None else self._shift_w(self._plan_w)
         if not np.all(np.isfinite(x0)):
-            return self._fallback(shifted, x0, "non-finite feedback state", 0, 0.0)
+            return self._fallback(shifted, x0, "non-finite feedback state", 0, t_start)
         p = self.parameter_vector(x0, x_ref)
-        if self.settings.backend == "rti":
-            return self._solve_rti(x0, p, shifted)
-        return self._solve_nlp(x0, p, shifted)
+        if self.settings.backend in ("rti", "sqp"):
+            return self._solve_sqp(x0, p, shifted, t_start)
+        return self._solve_nlp(x0, p, shifted, t_start)
 
-    def _solve_nlp(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None) -> NMPCSolution:
+    def _solve_nlp(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None, t_start: float) -> NMPCSolution:
         warm = self.settings.warm_start and shifted is not None
         args = dict(p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
         if warm:
@@ -554,15 +598,13 @@ class NMPC:
         else:
             solver = self._solver_cold
             args["x0"] = self.cold_guess(x0)
-        t0 = time.perf_counter()
         try:
             sol = solver(**args)
             error = None
         except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
             sol, error = None, exc
-        solve_time = time.perf_counter() - t0
         if error is not None:
-            return self._fallback(shifted, x0, "solver exception", 0, solve_time, detail=str(error))
+            return self._fallback(shifted, x0, "solver exception", 0, t_start, detail=str(error))
         stats = solver.stats()
         status = _status_string(stats)
         iterations = int(stats.get("iter_count", -1))
@@ -571,60 +613,157 @@ class NMPC:
         cost = float(sol["f"])
         finite = np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x)) and np.all(np.isfinite(lam_g))
         if not (bool(stats.get("success", False)) and finite and math.isfinite(cost)):
-            return self._fallback(shifted, x0, status, iterations, solve_time)
+            return self._fallback(shifted, x0, status, iterations, t_start)
         self._plan_w, self._lam_x, self._lam_g = w, lam_x, lam_g
-        return self._solution(w, True, status, iterations, solve_time, cost)
+        return self._solution(w, True, status, iterations, t_start, cost)
 
-    def _solve_rti(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None) -> NMPCSolution:
+    # --- RTI / SQP --------------------------------------------------------------------------------
+    def _solve_sqp(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None, t_start: float) -> NMPCSolution:
+        """SQP iterations on the NLP from the shifted plan (or the cold guess).
+
+        ``'rti'``: one Gauss-Newton step per call (the first call, or every call without warm start,
+        iterates to convergence, at most ``max_iter`` steps).  ``'sqp'``: exact-Hessian Newton steps
+        (Gauss-Newton whenever a Newton step is not usable) until the step is below ``tol``; not
+        converging within ``max_iter`` steps is a failure (fallback, counted).
+        """
         s, lay = self.settings, self.layout
+        N = s.horizon
         initialising = shifted is None or not s.warm_start
-        w = self.cold_guess(x0) if initialising else shifted
-        lam_x = np.zeros(lay.n_w) if (initialising or self._lam_x is None) else self._shift_lam_x(self._lam_x)
-        lam_a = np.zeros(lay.n_g) if (initialising or self._lam_g is None) else self._shift_lam_g(self._lam_g)
-        max_steps = s.max_iter if initialising else 1
-        qp_iter: int | None = 0
-        status = "not run"
-        t0 = time.perf_counter()
+        converge = initialising or s.backend == "sqp"
+        max_steps = s.max_iter if converge else 1
+        if initialising:
+            w = self.cold_guess(x0)
+            active, costate = np.zeros((N, N_INPUTS), dtype=np.int8), np.zeros((N + 1, N_STATES))
+        else:
+            w = shifted
+            active = shift_stages(self._active) if self._active is not None else np.zeros((N, N_INPUTS), np.int8)
+            costate = shift_stages(self._costate) if self._costate is not None else np.zeros((N + 1, N_STATES))
+        newton = s.backend == "sqp"
+        qp_iter, status, cost, converged, prev_step = 0, "not run", float("nan"), False, math.inf
+        step = 0
         try:
             for step in range(1, max_steps + 1):
-                g_k, J_k, c_k = self._rti_lin(w, p)
-                rhs = ca.mtimes(J_k, w) - g_k          # J (w_new - w) + g(w) = 0  <=>  J w_new = J w - g
-                sol = self._qp(h=self._rti_H, g=c_k, a=J_k, lba=rhs, uba=rhs, lbx=self.lbw, ubx=self.ubw,
-                               x0=w, lam_x0=lam_x, lam_a0=lam_a)
-                stats = self._qp.stats()
-                status = _status_string(stats)
-                n_qp = int(stats.get("iter_count", -1))
-                qp_iter = None if (qp_iter is None or n_qp < 0) else qp_iter + n_qp  # -1: not reported
-                w_new = np.asarray(sol["x"]).ravel()
-                lam_x, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
-                ok = bool(stats.get("success", False)) and np.all(np.isfinite(w_new))
+                ok, w_new, active, costate, lam_x, n_qp, status, cost = self._qp_step(w, p, active, costate, newton)
+                qp_iter += n_qp
                 if not ok:
                     break
                 step_norm = float(np.max(np.abs(w_new - w)))
                 w = w_new
-                if initialising and step_norm <= s.tol * (1.0 + float(np.max(np.abs(w)))):
+                if newton and step_norm > prev_step:        # no contraction: plain Gauss-Newton from here
+                    newton = False
+                    self.qp_stats["newton_steps_rejected"] += 1
+                prev_step = step_norm
+                if converge and step_norm <= s.tol * (1.0 + float(np.max(np.abs(w)))):
+                    converged = True
                     break
             error = None
         except RuntimeError as exc:
             ok, error = False, exc
-        solve_time = time.perf_counter() - t0
         if error is not None:
-            return self._fallback(shifted, x0, "QP solver exception", 0, solve_time, detail=str(error))
+            return self._fallback(shifted, x0, "QP solver exception", 0, t_start, detail=str(error))
         if not ok:
-            return self._fallback(shifted, x0, status, step, solve_time, qp_iter)
-        self._plan_w, self._lam_x, self._lam_g = w, lam_x, lam_a
-        return self._solution(w, True, status, step, solve_time, self.cost(w, p), qp_iterations=qp_iter)
+            return self._fallback(shifted, x0, status, step, t_start, qp_iter)
+        if s.backend == "sqp" and not converged:
+            return self._fallback(shifted, x0, f"SQP: no convergence in {max_steps} steps", step, t_start, qp_iter)
+        self._plan_w, self._active, self._costate = w, active, costate
+        self._lam_x = lam_x
+        self._lam_g = self._costate_to_lam_g(costate)
+        if not math.isfinite(cost):
+            cost = self.cost(w, p)
+        return self._solution(w, True, status, step, t_start, cost, qp_iterations=qp_iter)
+
+    def _costate_to_lam_g(self, costate: np.ndarray) -> np.ndarray:
+        """NLP multipliers of g (CasADi sign) from costates: lam(init) = -lambda_0, lam(gap_j) = -lambda_{j+1}."""
+        lam_g = np.empty(self.layout.n_g)
+        lam_g[self.layout.costate] = -costate
+        return lam_g
+
+    def _qp_step(self, w: np.ndarray, p: np.ndarray, active: np.ndarray, costate: np.ndarray, newton: bool):
+        """One SQP step: solve the QP at ``w`` (Riccati with active set, else the general QP solver).
+
+        Returns ``(ok, w_new, active, costate, lam_x, n_qp, status, cost)``; ``cost`` is NaN when not known.
+        """
+        k = self.kernel
+        if k is None:
+            return self._conic_step(w, p, self.settings.rti_qp_solver)
+        lay, N, lim = self.layout, self.settings.horizon, self.limits
+        nz = (N_STATES + N_INPUTS) * N
+        k.w[:] = w
+        k.p[:] = p
+        U = k.w[:nz].reshape(N, N_STATES + N_INPUTS)[:, N_STATES:]          # a view (stage-wise layout)
+        use_newton = newton and k.exact_hessian
+        if k.exact_hessian:
+            k.lam[:] = costate[1:] if use_newton else 0.0
+        active = active.copy()
+        n_qp = 0
+        settled = False
+        while n_qp < AS_MAX_SOLVES:
+            free = active == 0
+            k.free[:] = free
+            k.fix[:] = np.where(active < 0, self._u_lo - U, np.where(active > 0, self._u_hi - U, 0.0))
+            n_qp += 1
+            self.qp_stats["riccati_solves"] += 1
+            if not k():
+                if use_newton:                               # Hessian not positive definite: Gauss-Newton
+                    use_newton = False
+                    k.lam[:] = 0.0
+                    self.qp_stats["newton_steps_rejected"] += 1
+                    continue
+                return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp)
+            U_new = k.w_new[:nz].reshape(N, N_STATES + N_INPUTS)[:, N_STATES:]
+            add_lo = free & (U_new < self._u_lo - AS_TOL)
+            add_hi = free & (U_new > self._u_hi + AS_TOL)
+            drop = ((active < 0) & (k.nu > AS_TOL)) | ((active > 0) & (k.nu < -AS_TOL))
+            if not (add_lo.any() or add_hi.any() or drop.any()):
+                settled = True
+                break
+            active[add_lo], active[add_hi], active[drop] = -1, 1, 0
+        if not settled:
+            return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp)
+        tilt = k.w_new[lay.x[1:][:, list(TILT_STATES)]]
+        if np.any(np.abs(tilt) > lim.tilt_ref_max + AS_TOL):     # a state bound (4.62): general QP
+            return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp)
+        w_new = k.w_new.copy()
+        lam_x = np.zeros(lay.n_w)
+        lam_x[lay.u] = np.where(active != 0, k.nu, 0.0)
+        return True, w_new, active, k.costate.copy(), lam_x, n_qp, "QP solved (riccati)", float(k.cost[0])
+
+    def _conic_step(self, w: np.ndarray, p: np.ndarray, solver: str, n_before: int = 0):
+        """One SQP step with the general sparse QP (Gauss-Newton Hessian) of ``rti_qp_solver``/fallback."""
+        lay = self.layout
+        if self.kernel is not None:
+            self.qp_stats["conic_fallbacks"] += 1
+        g_k, J_k, c_k = self._rti_lin(w, p)
+        rhs = ca.mtimes(J_k, w) - g_k          # J (w_new - w) + g(w) = 0  <=>  J w_new = J w - g
+        lam_x0 = self._lam_x if self._lam_x is not None and self._lam_x.shape == (lay.n_w,) else np.zeros(lay.n_w)
+        sol = self._qp(h=self._rti_H, g=c_k, a=J_k, lba=rhs, uba=rhs, lbx=self.lbw, ubx=self.ubw, x0=w,
+                       lam_x0=lam_x0, lam_a0=np.zeros(lay.n_g))
+        stats = self._qp.stats()
+        status = _status_string(stats)
+        if self.kernel is not None:
+            status = f"{status} ({solver} fallback)"
+        n_qp = int(stats.get("iter_count", -1))
+        w_new = np.asarray(sol["x"]).ravel()
+        lam_x, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
+        costate = -lam_a[lay.costate]
+        lam_u = lam_x[lay.u]
+        U = w_new[lay.u]
+        active = np.where((lam_u < -AS_TOL) & (U <= self.limits.u_min + 1e-7), -1,
+                          np.where((lam_u > AS_TOL) & (U >= self.limits.u_max - 1e-7), 1, 0)).astype(np.int8)
+        return ok, w_new, active, costate, lam_x, n_before + max(n_qp, 0), status, float("nan")
 
     # ---------------------------------------------------------------------------------------------
-    def _solution(self, w: np.ndarray, success: bool, status: str, iterations: int, solve_time: float,
+    def _solution(self, w: np.ndarray, success: bool, status: str, iterations: int, t_start: float,
                   cost: float, fallback: bool = False, qp_iterations: int | None = None) -> NMPCSolution:
         X, U = self.unpack(w)
         u = np.clip(U[0], self.limits.u_min, self.limits.u_max)  # IPOPT may relax bounds by ~1e-8
         return NMPCSolution(u=u, U=U, X=X, success=success, status=status, iterations=iterations,
-                            solve_time=solve_time, cost=cost, fallback=fallback, qp_iterations=qp_iterations)
+                            solve_time=time.perf_counter() - t_start, cost=cost, fallback=fallback,
+                            qp_iterations=qp_iterations)
 
     def _fallback(self, shifted: np.ndarray | None, x0: np.ndarray, status: str, iterations: int,
-                  solve_time: float, qp_iterations: int | None = None, detail: str = "") -> NMPCSolution:
+                  t_start: float, qp_iterations: int | None = None, detail: str = "") -> NMPCSolution:
         """Failed solve: apply the shifted previous plan (4.58)-(4.59), or hover when there is none."""
         self.counters["nmpc_failures"] += 1
         self.counters["nmpc_fallbacks"] += 1
@@ -632,7 +771,9 @@ class NMPC:
             self._plan_w = shifted                    # the plan we now follow; duals keep their shift too
             if self._lam_g is not None:
                 self._lam_x, self._lam_g = self._shift_lam_x(self._lam_x), self._shift_lam_g(self._lam_g)
-            sol = self._solution(shifted, False, status, iterations, solve_time, float("nan"), fallback=True,
+            if self._active is not None:
+                self._active, self._costate = shift_stages(self._active), shift_stages(self._costate)
+            sol = self._solution(shifted, False, status, iterations, t_start, float("nan"), fallback=True,
                                  qp_iterations=qp_iterations)
             sol.detail = detail or "applied the shifted previous plan (4.58)-(4.59)"
             return sol
@@ -644,7 +785,8 @@ class NMPC:
             for j in range(N):
                 X[j + 1] = np.asarray(self.f_d(X[j], U[j])).ravel()
         return NMPCSolution(u=self.u_hover.copy(), U=U, X=X, success=False, status=status, iterations=iterations,
-                            solve_time=solve_time, cost=float("nan"), fallback=True, qp_iterations=qp_iterations,
+                            solve_time=time.perf_counter() - t_start, cost=float("nan"), fallback=True,
+                            qp_iterations=qp_iterations,
                             detail=detail or "no previous plan: applied the hover input clipped to the bounds")
 
 
@@ -719,3 +861,266 @@ def _rti_qp_options(name: str, layout: NLPLayout) -> dict:
     if name == "proxqp":
         return {"proxqp": {"verbose": False}}
     raise ValueError(f"unknown RTI QP solver {name!r}")
+
+
+# =================================================================================================
+# Structure-exploiting QP for the RTI / SQP backends: Riccati recursion + primal-dual active set
+# =================================================================================================
+#: Primal / dual tolerance of the active-set test on the input bounds (absolute, [N] / [N m] and
+#: multiplier units).
+AS_TOL = 1e-9
+#: Largest number of active-set changes (Riccati solves) per QP before the general QP solver is used.
+AS_MAX_SOLVES = 20
+#: Environment variables: ``QUADLIB_JIT_DIR`` (compile cache folder) and ``QUADLIB_NO_JIT=1`` (never compile).
+JIT_DIR_ENV, NO_JIT_ENV = "QUADLIB_JIT_DIR", "QUADLIB_NO_JIT"
+JIT_FLAGS = ("-O2", "-fPIC", "-shared")
+
+
+def _chol_solve(M: ca.SX, rhs: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Explicit Cholesky ``M = L L'`` of a small SPD SX matrix; returns ``(L, L^{-1} rhs)``.
+
+    A matrix that is not positive definite gives NaN (square root of a negative number), which the
+    caller detects numerically.
+    """
+    n = M.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = M[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        L[j][j] = ca.sqrt(s)
+        for i in range(j + 1, n):
+            s = M[i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = s / L[j][j]
+    cols = []
+    for c in range(rhs.shape[1]):
+        y = [None] * n
+        for i in range(n):
+            s = rhs[i, c]
+            for k in range(i):
+                s = s - L[i][k] * y[k]
+            y[i] = s / L[i][i]
+        cols.append(ca.vertcat(*y))
+    Lm = ca.SX(n, n)
+    for i in range(n):
+        for j in range(i + 1):
+            Lm[i, j] = L[i][j]
+    return Lm, ca.horzcat(*cols)
+
+
+def _back_substitute(L: ca.SX, Y: ca.SX) -> ca.SX:
+    """Solve ``L' X = Y`` for a lower-triangular SX ``L`` (explicit back substitution)."""
+    n = L.shape[0]
+    cols = []
+    for c in range(Y.shape[1]):
+        z = [None] * n
+        for i in reversed(range(n)):
+            s = Y[i, c]
+            for k in range(i + 1, n):
+                s = s - L[k, i] * z[k]
+            z[i] = s / L[i, i]
+        cols.append(ca.vertcat(*z))
+    return ca.horzcat(*cols)
+
+
+def jit_cache_dir() -> Path:
+    """Folder of the compiled kernels: ``$QUADLIB_JIT_DIR``, else ``results/cache/jit`` (git-ignored)."""
+    env = os.environ.get(JIT_DIR_ENV)
+    if env:
+        return Path(env)
+    from quadlib.paths import RESULTS_DIR
+    return RESULTS_DIR / "cache" / "jit"
+
+
+def compile_function(fn: ca.Function) -> tuple[ca.Function, str]:
+    """C-compile a CasADi function once (cached by a hash of its generated source) and load it.
+
+    Returns ``(function, how)`` with ``how`` one of ``'compiled'``, ``'cached'`` or ``'vm: <reason>'``
+    (the CasADi virtual machine, i.e. ``fn`` itself, when compilation is disabled via
+    ``QUADLIB_NO_JIT=1``, no C compiler is found, or compilation fails).  The compiled function evaluates
+    the same operations in the same order (no fast-math flags), so both give the same numbers.
+    """
+    if os.environ.get(NO_JIT_ENV, "") not in ("", "0"):
+        return fn, f"vm: {NO_JIT_ENV} is set"
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return fn, "vm: no C compiler (gcc/cc) found"
+    gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    gen.add(fn)
+    src = gen.dump()
+    key = hashlib.sha256("\n".join([src, ca.__version__, cc, *JIT_FLAGS]).encode()).hexdigest()[:20]
+    folder = jit_cache_dir()
+    lib = folder / f"{fn.name()}_{key}.so"
+    how = "cached"
+    try:
+        if not lib.exists():
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
+                c_file, so_tmp = Path(tmp) / f"{fn.name()}.c", Path(tmp) / "lib.so"
+                c_file.write_text(src)
+                proc = subprocess.run([cc, *JIT_FLAGS, "-o", str(so_tmp), str(c_file), "-lm"],
+                                      capture_output=True, text=True, timeout=300)
+                if proc.returncode != 0:
+                    return fn, f"vm: compilation failed ({proc.stderr.strip()[:200]})"
+                os.replace(so_tmp, lib)                     # atomic: concurrent builders agree
+            how = "compiled"
+        return ca.external(fn.name(), str(lib)), how
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        return fn, f"vm: {type(exc).__name__}: {str(exc)[:200]}"
+
+
+class RiccatiKernel:
+    """One Riccati solve of the RTI/SQP quadratic program of the multiple-shooting NLP, as ONE function.
+
+    The QP of an SQP step at the linearisation point ``w`` (stage-wise ``X_j, U_j``) is, in step form
+    ``dX_j, dU_j``::
+
+        min  sum_j 1/2 [dX;dU]' H_j [dX;dU] + [q_j; r_j]' [dX; dU]
+        s.t. dX_0 = X(k) - X_0,   dX_{j+1} = A_j dX_j + B_j dU_j + d_j,   some dU_j components fixed
+
+    with A_j, B_j the Jacobians of f of (4.47) at (X_j, U_j), d_j = f(X_j, U_j) - X_{j+1} (minus the gap),
+    q_j = 2 Q (X_j - Xref_j), r_j = 2 R (U_j - U_ref) and ``H_j`` the Gauss-Newton Hessian
+    ``blockdiag(2Q, 2R)`` (``exact_hessian=False``) or the exact Hessian of the Lagrangian
+    ``blockdiag(2Q, 2R) + d2(lambda_{j+1}' f)/d(X_j, U_j)^2`` (``exact_hessian=True``, costates
+    ``lambda`` as input).  Inputs on an active bound are fixed (``free = 0``, step ``fix``) by masking,
+    which keeps every matrix's structure fixed.
+
+    It is solved by the backward Riccati recursion (a ``mapaccum`` of one stage function, P_N = 0: no
+    terminal cost) and a forward roll-out (another ``mapaccum``), which also returns the costates
+    ``lambda_j = P_j dX_j + p_j`` (the multipliers of the linearised dynamics) and the multipliers of the
+    fixed inputs.  The stage functions are CasADi SX (structural zeros of A_j, B_j and the diagonal
+    weights are exploited symbolically); the whole solve is C-compiled once (:func:`compile_function`,
+    cached) and called through CasADi's buffer interface (no array conversion per call).
+
+    ``w``/``p``/``free``/``fix``/``lam`` are NumPy input buffers; ``w_new`` (= w + dw), ``costate``
+    (N+1, 12), ``nu`` (N, 4) (minus the gradient of the Lagrangian w.r.t. U: the bound multipliers of the
+    fixed inputs, CasADi's sign convention) and ``cost`` (J_N of (4.42) at ``w_new``) are output buffers.
+    """
+
+    def __init__(self, f_d: ca.Function, Q, R, u_ref, horizon: int, exact_hessian: bool, jit: bool,
+                 tag: str) -> None:
+        nx, nu, N = N_STATES, N_INPUTS, horizon
+        self.horizon, self.exact_hessian = N, exact_hessian
+        Q2, R2 = 2.0 * np.asarray(Q, float), 2.0 * np.asarray(R, float)
+        u_ref = np.asarray(u_ref, float)
+
+        # --- backward stage: (P_{j+1}, p_{j+1}) -> (P_j, p_j), feedback K_j, k_j ------------------
+        x, xn, xr = (ca.SX.sym(s, nx) for s in ("x", "xn", "xr"))
+        u, free, fix = (ca.SX.sym(s, nu) for s in ("u", "free", "fix"))
+        lam1 = ca.SX.sym("lam1", nx)
+        acc = ca.SX.sym("acc", nx * nx + nx)
+        P, p = ca.reshape(acc[:nx * nx], nx, nx), acc[nx * nx:]
+        fx = f_d(x, u)
+        A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)
+        d = fx - xn
+        q, r = Q2 * (x - xr), R2 * (u - u_ref)
+        Rh, Sh, Qh = ca.SX(ca.diag(R2)), ca.SX(nu, nx), ca.SX(ca.diag(Q2))
+        if exact_hessian:
+            Hl = ca.hessian(ca.dot(lam1, fx), ca.vertcat(x, u))[0]
+            Qh, Sh, Rh = Qh + Hl[:nx, :nx], Sh + Hl[nx:, :nx], Rh + Hl[nx:, nx:]
+        F, Fc = ca.diag(free), ca.diag(1 - free)
+        fixed_step = (1 - free) * fix
+        Bm = ca.mtimes(B, F)
+        d_eff = d + ca.mtimes(B, fixed_step)
+        r_eff = r + ca.mtimes(Rh, fixed_step)
+        q_eff = q + ca.mtimes(Sh.T, fixed_step)
+        s_vec = ca.mtimes(P, d_eff) + p
+        PA = ca.mtimes(P, A)
+        Quu = ca.mtimes([F, Rh, F]) + Fc + ca.mtimes([Bm.T, P, Bm])
+        Qux = ca.mtimes(F, Sh) + ca.mtimes(Bm.T, PA)
+        Qxx = Qh + ca.mtimes(A.T, PA)
+        qu = free * (r_eff + ca.mtimes(B.T, s_vec)) - fixed_step
+        qx = q_eff + ca.mtimes(A.T, s_vec)
+        L, Y = _chol_solve(Quu, ca.horzcat(Qux, qu))
+        Yx, yq = Y[:, :nx], Y[:, nx]
+        P_new = ca.densify(ca.tril2symm(ca.tril(Qxx - ca.mtimes(Yx.T, Yx))))   # lower triangle only
+        p_new = qx - ca.mtimes(Yx.T, yq)
+        KK = -_back_substitute(L, ca.horzcat(Yx, yq))                           # [K_j, k_j]
+        ins = [acc, x, u, xn, xr, free, fix] + ([lam1] if exact_hessian else [])
+        outs = [ca.vertcat(ca.vec(P_new), p_new), ca.vec(A), ca.vec(B), d, ca.vec(KK), acc]
+        if exact_hessian:
+            outs.append(ca.vec(ca.densify(ca.horzcat(Sh, Rh))))
+        backward = ca.Function(f"{tag}_bw", ins, outs)
+
+        # --- forward stage: dX_j -> dX_{j+1}, dU_j, lambda_{j+1}, multipliers of the inputs ----------
+        dx = ca.SX.sym("dx", nx)
+        Av, Bv, dv = ca.SX.sym("A", nx * nx), ca.SX.sym("B", nx * nu), ca.SX.sym("d", nx)
+        KKv, acc1, uu = ca.SX.sym("KK", nu * (nx + 1)), ca.SX.sym("acc1", nx * nx + nx), ca.SX.sym("u", nu)
+        SRv = ca.SX.sym("SR", nu * (nx + nu))
+        A_, B_ = ca.reshape(Av, nx, nx), ca.reshape(Bv, nx, nu)
+        KK_ = ca.reshape(KKv, nu, nx + 1)
+        P1, p1 = ca.reshape(acc1[:nx * nx], nx, nx), acc1[nx * nx:]
+        du = ca.mtimes(KK_[:, :nx], dx) + KK_[:, nx]
+        dxn = ca.mtimes(A_, dx) + ca.mtimes(B_, du) + dv
+        lam_next = ca.mtimes(P1, dxn) + p1
+        if exact_hessian:
+            SR = ca.reshape(SRv, nu, nx + nu)
+            grad_u = R2 * (uu - u_ref) + ca.mtimes(SR[:, :nx], dx) + ca.mtimes(SR[:, nx:], du)
+        else:
+            grad_u = R2 * (uu + du - u_ref)
+        grad_u = grad_u + ca.mtimes(B_.T, lam_next)
+        f_ins = [dx, Av, Bv, dv, KKv, acc1, uu] + ([SRv] if exact_hessian else [])
+        forward = ca.Function(f"{tag}_fw", f_ins, [dxn, du, lam_next, -grad_u])
+
+        # --- the whole solve (MX): stage data from w and p, backward then forward sweep -------------
+        n_w = nx * (N + 1) + nu * N
+        W, Pp = ca.MX.sym("w", n_w), ca.MX.sym("p", nx * (N + 2))
+        FREE, FIX, LAM = ca.MX.sym("free", nu * N), ca.MX.sym("fix", nu * N), ca.MX.sym("lam", nx * N)
+        Z = ca.reshape(W[:(nx + nu) * N], nx + nu, N)
+        X, U, XN = Z[:nx, :], Z[nx:, :], W[(nx + nu) * N:]
+        X_next = ca.horzcat(X[:, 1:], XN)
+        XR = ca.reshape(Pp[nx:], nx, N + 1)[:, :N]
+        rev = list(range(N - 1, -1, -1))
+        b_args = [ca.MX.zeros(nx * nx + nx, 1), X[:, rev], U[:, rev], X_next[:, rev], XR[:, rev],
+                  ca.reshape(FREE, nu, N)[:, rev], ca.reshape(FIX, nu, N)[:, rev]]
+        if exact_hessian:
+            b_args.append(ca.reshape(LAM, nx, N)[:, rev])
+        b_out = backward.mapaccum(f"{tag}_bwN", N)(*b_args)
+        acc_all, Am, Bm_, dm, KKm, acc_in = (b_out[i][:, rev] for i in range(6))
+        P0 = ca.reshape(acc_all[:nx * nx, 0], nx, nx)
+        p0 = acc_all[nx * nx:, 0]
+        dx0 = Pp[:nx] - X[:, 0]                                      # linearised (4.49), first row
+        f_args = [dx0, Am, Bm_, dm, KKm, acc_in, U] + ([b_out[6][:, rev]] if exact_hessian else [])
+        DXn, DU, LAMn, NU = forward.mapaccum(f"{tag}_fwN", N)(*f_args)
+        DX = ca.horzcat(dx0, DXn)
+        dW = ca.vertcat(ca.vec(ca.vertcat(DX[:, :N], DU)), DX[:, N])
+        costate = ca.horzcat(ca.mtimes(P0, dx0) + p0, LAMn)
+        E, V = X + DX[:, :N] - XR, U + DU - ca.DM(u_ref)
+        cost = ca.dot(ca.sum2(E * E), ca.DM(Q2 / 2)) + ca.dot(ca.sum2(V * V), ca.DM(R2 / 2))   # (4.42)
+        m_ins = [W, Pp, FREE, FIX] + ([LAM] if exact_hessian else [])
+        fn = ca.Function(tag, m_ins, [W + dW, ca.vec(costate), ca.vec(NU), cost])
+        self.instructions = {"backward_stage": backward.n_instructions(), "forward_stage": forward.n_instructions()}
+        self.function, self.how = compile_function(fn) if jit else (fn, "vm: jit=False")
+
+        # --- buffers (the compiled function reads and writes these arrays in place) ---------------
+        self.w, self.p = np.zeros(n_w), np.zeros(nx * (N + 2))
+        self.free, self.fix = np.ones((N, nu)), np.zeros((N, nu))
+        self.lam = np.zeros((N, nx))
+        self.w_new, self.costate, self.nu = np.zeros(n_w), np.zeros((N + 1, nx)), np.zeros((N, nu))
+        self.cost = np.zeros(1)
+        ins_np = [self.w, self.p, self.free, self.fix] + ([self.lam] if exact_hessian else [])
+        outs_np = [self.w_new, self.costate, self.nu, self.cost]
+        try:
+            buf, self._trigger = self.function.buffer()
+            for i, a in enumerate(ins_np):
+                buf.set_arg(i, memoryview(a.reshape(-1)))
+            for i, a in enumerate(outs_np):
+                buf.set_res(i, memoryview(a.reshape(-1)))
+            self._buffer = buf
+        except (AttributeError, RuntimeError, TypeError):    # no buffer API: ordinary calls
+            self._buffer = None
+        self._ins, self._outs = ins_np, outs_np
+
+    def __call__(self) -> bool:
+        """Solve with the current input buffers; ``True`` if the outputs are finite."""
+        if self._buffer is not None:
+            self._trigger()
+            if self._buffer.ret() != 0:
+                return False
+        else:
+            res = self.function(*[a.reshape(-1) for a in self._ins])
+            for out, r in zip(self._outs, res):
+                out.reshape(-1)[:] = np.asarray(r).ravel()
+        return bool(np.isfinite(self.w_new).all() and np.isfinite(self.costate).all())

@@ -244,7 +244,7 @@ def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(refe
     ({"Q": (1.0,) * 11 + (-1.0,)}, r"Q must be positive semi-definite"),
     ({"Q": (1.0,) * 11}, r"Q must be the 12 diagonal entries"),
     ({"R": (1.0, 1.0, 1.0, 0.0)}, r"R must be positive definite"),
-    ({"backend": "acados"}, r"backend must be one of \['ipopt', 'fatrop', 'rti'\] \(available"),
+    ({"backend": "acados"}, r"backend must be one of \['ipopt', 'fatrop', 'rti', 'sqp'\] \(available"),
     ({"integrator": "rk45"}, r"integrator must be one of"),
     ({"max_iter": 0}, r"max_iter must be an integer >= 1"),
     ({"rti_qp_solver": "gurobi"}, r"rti_qp_solver must be one of"),
