@@ -497,8 +497,13 @@ class NMPC:
             N = s.horizon
             self._u_lo = np.tile(self.limits.u_min, (N, 1))
             self._u_hi = np.tile(self.limits.u_max, (N, 1))
-        #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps.
-        self.qp_stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0}
+        #: Merit function of the line search of the converging SQP iterations.
+        self.merit = MeritFunction(self.f_d, s.Q, s.R, self._input_reference(), s.horizon, s.jit)
+        #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
+        #: backtracking steps.
+        self.qp_stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0, "backtracks": 0,
+                         "nlp_backups": 0}
+        self._backup = None
 
     # ---------------------------------------------------------------------------------------------
     # warm start bookkeeping
@@ -621,16 +626,23 @@ class NMPC:
     def _solve_sqp(self, x0: np.ndarray, p: np.ndarray, shifted: np.ndarray | None, t_start: float) -> NMPCSolution:
         """SQP iterations on the NLP from the shifted plan (or the cold guess).
 
-        ``'rti'``: one Gauss-Newton step per call (the first call, or every call without warm start,
-        iterates to convergence, at most ``max_iter`` steps).  ``'sqp'``: exact-Hessian Newton steps
-        (Gauss-Newton whenever a Newton step is not usable) until the step is below ``tol``; not
-        converging within ``max_iter`` steps is a failure (fallback, counted).
+        ``'rti'``: one Gauss-Newton step per call, the QP solved by the Riccati solver (or the general QP
+        solver when a tilt bound is active).  The first call, and every call without warm start, iterates
+        the Gauss-Newton SQP (line search) to convergence, at most ``max_iter`` steps.
+
+        ``'sqp'``: exact-Hessian Newton steps (Gauss-Newton whenever a Newton step is not a descent
+        direction or does not contract), line search on an exact-penalty merit function, until the step is
+        below ``tol``.  Whenever the Riccati solver does not apply (an active tilt bound) or the iterations
+        do not converge within ``min(max_iter, SQP_MAX_STEPS)`` steps, the NLP is solved by the backup
+        interior-point solver (IPOPT, warm-started from the SQP iterate), so a reported success is always
+        a converged NLP solution; the backup failing too is a failure (fallback, counted).
         """
-        s, lay = self.settings, self.layout
+        s = self.settings
         N = s.horizon
         initialising = shifted is None or not s.warm_start
-        converge = initialising or s.backend == "sqp"
-        max_steps = s.max_iter if converge else 1
+        exact = s.backend == "sqp"
+        converge = initialising or exact
+        max_steps = min(s.max_iter, SQP_MAX_STEPS) if converge else 1
         if initialising:
             w = self.cold_guess(x0)
             active, costate = np.zeros((N, N_INPUTS), dtype=np.int8), np.zeros((N + 1, N_STATES))
@@ -638,39 +650,105 @@ class NMPC:
             w = shifted
             active = shift_stages(self._active) if self._active is not None else np.zeros((N, N_INPUTS), np.int8)
             costate = shift_stages(self._costate) if self._costate is not None else np.zeros((N + 1, N_STATES))
-        newton = s.backend == "sqp"
+        newton = exact
+        self.merit.p[:] = p
         qp_iter, status, cost, converged, prev_step = 0, "not run", float("nan"), False, math.inf
-        step = 0
+        step, mu, ok, lam_x = 0, 0.0, False, None
         try:
             for step in range(1, max_steps + 1):
-                ok, w_new, active, costate, lam_x, n_qp, status, cost = self._qp_step(w, p, active, costate, newton)
+                ok, w_new, active_new, costate_new, lam_x, n_qp, status, cost = self._qp_step(
+                    w, p, active, costate, newton, allow_conic=not exact)
                 qp_iter += n_qp
                 if not ok:
                     break
-                step_norm = float(np.max(np.abs(w_new - w)))
-                w = w_new
+                dw = w_new - w
+                w_scale = 1.0 + float(np.max(np.abs(w)))
+                step_norm = float(np.max(np.abs(dw)))
+                alpha = 1.0
+                if converge and step_norm > LS_FULL_STEP * w_scale:
+                    # line search on the exact penalty J_N + mu ||g||_1 (Nocedal & Wright 18.3)
+                    J0, g0, dJ = self.merit(w, dw)
+                    mu = max(mu, 1.1 * float(np.max(np.abs(costate_new))) + 1e-8)
+                    slope = dJ - mu * g0
+                    if newton and not slope < 0.0:       # Newton direction not a descent direction
+                        newton = False
+                        self.qp_stats["newton_steps_rejected"] += 1
+                        continue
+                    phi0 = J0 + mu * g0
+                    while True:
+                        Jt, gt, _ = self.merit(w + alpha * dw)
+                        if Jt + mu * gt <= phi0 + LS_ARMIJO * alpha * min(slope, 0.0) or alpha <= LS_ALPHA_MIN:
+                            break
+                        alpha *= 0.5
+                        self.qp_stats["backtracks"] += 1
+                    if alpha < 1.0:
+                        cost = Jt
+                if alpha == 1.0:
+                    w, costate = w_new, costate_new
+                else:
+                    w, costate = w + alpha * dw, costate + alpha * (costate_new - costate)
+                active = active_new
                 if newton and step_norm > prev_step:        # no contraction: plain Gauss-Newton from here
                     newton = False
                     self.qp_stats["newton_steps_rejected"] += 1
                 prev_step = step_norm
-                if converge and step_norm <= s.tol * (1.0 + float(np.max(np.abs(w)))):
+                if converge and alpha == 1.0 and step_norm <= s.tol * w_scale:
                     converged = True
                     break
             error = None
         except RuntimeError as exc:
             ok, error = False, exc
-        if error is not None:
+        if converge and not converged:
+            # exactness first: the backup interior-point solver, warm-started from the SQP iterate
+            ok, w, active, costate, lam_x, n_it, status, cost = self._backup_solve(w, p, costate, lam_x, step > 1)
+            step += n_it
+            if not ok:
+                return self._fallback(shifted, x0, status, step, t_start, qp_iter)
+        elif error is not None:
             return self._fallback(shifted, x0, "QP solver exception", 0, t_start, detail=str(error))
-        if not ok:
+        elif not ok:
             return self._fallback(shifted, x0, status, step, t_start, qp_iter)
-        if s.backend == "sqp" and not converged:
-            return self._fallback(shifted, x0, f"SQP: no convergence in {max_steps} steps", step, t_start, qp_iter)
         self._plan_w, self._active, self._costate = w, active, costate
-        self._lam_x = lam_x
+        self._lam_x = lam_x if lam_x is not None else np.zeros(self.layout.n_w)
         self._lam_g = self._costate_to_lam_g(costate)
         if not math.isfinite(cost):
             cost = self.cost(w, p)
         return self._solution(w, True, status, step, t_start, cost, qp_iterations=qp_iter)
+
+    def _backup_solve(self, w: np.ndarray, p: np.ndarray, costate: np.ndarray, lam_x: np.ndarray | None,
+                      warm: bool):
+        """Solve the NLP with IPOPT from ``w`` (built on first use); same return tuple as :meth:`_qp_step`."""
+        s, lay = self.settings, self.layout
+        self.qp_stats["nlp_backups"] += 1
+        if self._backup is None:
+            cold = {**IPOPT_COLD_OPTIONS, "max_iter": s.max_iter, "tol": s.tol}
+            self._backup = (ca.nlpsol("nmpc_backup", "ipopt", self.nlp, {**_COMMON_SOLVER_OPTIONS, "ipopt": cold}),
+                            ca.nlpsol("nmpc_backup_warm", "ipopt", self.nlp,
+                                      {**_COMMON_SOLVER_OPTIONS, "ipopt": {**cold, **IPOPT_WARM_OPTIONS}}))
+        solver = self._backup[1 if warm else 0]
+        args = dict(x0=w, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        if warm:
+            args.update(lam_x0=lam_x if lam_x is not None else np.zeros(lay.n_w),
+                        lam_g0=self._costate_to_lam_g(costate))
+        try:
+            sol = solver(**args)
+        except RuntimeError as exc:
+            return False, w, None, costate, lam_x, 0, f"backup solver exception: {exc}", float("nan")
+        stats = solver.stats()
+        w_new = np.asarray(sol["x"]).ravel()
+        lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)) and np.all(np.isfinite(lam_g)))
+        status = f"{_status_string(stats)} (ipopt backup)"
+        active = self._active_from_multipliers(w_new, lam_x)
+        return (ok, w_new, active, -lam_g[lay.costate], lam_x, int(stats.get("iter_count", 0)), status,
+                float(sol["f"]))
+
+    def _active_from_multipliers(self, w: np.ndarray, lam_x: np.ndarray) -> np.ndarray:
+        """Active input bounds (N, 4) from bound multipliers (CasADi sign) of a solution ``w``."""
+        lam_u, U = lam_x[self.layout.u], w[self.layout.u]
+        lo = (lam_u < -AS_TOL) & (U <= self.limits.u_min + 1e-6)
+        hi = (lam_u > AS_TOL) & (U >= self.limits.u_max - 1e-6)
+        return np.where(lo, -1, np.where(hi, 1, 0)).astype(np.int8)
 
     def _costate_to_lam_g(self, costate: np.ndarray) -> np.ndarray:
         """NLP multipliers of g (CasADi sign) from costates: lam(init) = -lambda_0, lam(gap_j) = -lambda_{j+1}."""
@@ -678,10 +756,12 @@ class NMPC:
         lam_g[self.layout.costate] = -costate
         return lam_g
 
-    def _qp_step(self, w: np.ndarray, p: np.ndarray, active: np.ndarray, costate: np.ndarray, newton: bool):
+    def _qp_step(self, w: np.ndarray, p: np.ndarray, active: np.ndarray, costate: np.ndarray, newton: bool,
+                 allow_conic: bool = True):
         """One SQP step: solve the QP at ``w`` (Riccati with active set, else the general QP solver).
 
         Returns ``(ok, w_new, active, costate, lam_x, n_qp, status, cost)``; ``cost`` is NaN when not known.
+        With ``allow_conic=False`` a QP the Riccati solver cannot handle returns ``ok=False`` instead.
         """
         k = self.kernel
         if k is None:
@@ -709,7 +789,7 @@ class NMPC:
                     k.lam[:] = 0.0
                     self.qp_stats["newton_steps_rejected"] += 1
                     continue
-                return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp)
+                return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp, allow_conic)
             U_new = k.w_new[:nz].reshape(N, N_STATES + N_INPUTS)[:, N_STATES:]
             add_lo = free & (U_new < self._u_lo - AS_TOL)
             add_hi = free & (U_new > self._u_hi + AS_TOL)
@@ -719,18 +799,20 @@ class NMPC:
                 break
             active[add_lo], active[add_hi], active[drop] = -1, 1, 0
         if not settled:
-            return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp)
+            return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp, allow_conic)
         tilt = k.w_new[lay.x[1:][:, list(TILT_STATES)]]
         if np.any(np.abs(tilt) > lim.tilt_ref_max + AS_TOL):     # a state bound (4.62): general QP
-            return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp)
+            return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp, allow_conic)
         w_new = k.w_new.copy()
         lam_x = np.zeros(lay.n_w)
         lam_x[lay.u] = np.where(active != 0, k.nu, 0.0)
         return True, w_new, active, k.costate.copy(), lam_x, n_qp, "QP solved (riccati)", float(k.cost[0])
 
-    def _conic_step(self, w: np.ndarray, p: np.ndarray, solver: str, n_before: int = 0):
+    def _conic_step(self, w: np.ndarray, p: np.ndarray, solver: str, n_before: int = 0, allow: bool = True):
         """One SQP step with the general sparse QP (Gauss-Newton Hessian) of ``rti_qp_solver``/fallback."""
         lay = self.layout
+        if not allow:
+            return False, w, None, None, None, n_before, "QP outside the Riccati solver's scope", float("nan")
         if self.kernel is not None:
             self.qp_stats["conic_fallbacks"] += 1
         g_k, J_k, c_k = self._rti_lin(w, p)
@@ -747,10 +829,7 @@ class NMPC:
         lam_x, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
         costate = -lam_a[lay.costate]
-        lam_u = lam_x[lay.u]
-        U = w_new[lay.u]
-        active = np.where((lam_u < -AS_TOL) & (U <= self.limits.u_min + 1e-7), -1,
-                          np.where((lam_u > AS_TOL) & (U >= self.limits.u_max - 1e-7), 1, 0)).astype(np.int8)
+        active = self._active_from_multipliers(w_new, lam_x)
         return ok, w_new, active, costate, lam_x, n_before + max(n_qp, 0), status, float("nan")
 
     # ---------------------------------------------------------------------------------------------
@@ -871,6 +950,11 @@ def _rti_qp_options(name: str, layout: NLPLayout) -> dict:
 AS_TOL = 1e-9
 #: Largest number of active-set changes (Riccati solves) per QP before the general QP solver is used.
 AS_MAX_SOLVES = 20
+#: Line search of the converging SQP iterations: full steps below LS_FULL_STEP (1 + ||w||_inf) are taken
+#: without a merit test (local convergence region), Armijo constant, smallest step.
+LS_FULL_STEP, LS_ARMIJO, LS_ALPHA_MIN = 1e-6, 1e-4, 1e-6
+#: Largest number of SQP steps of the ``'sqp'`` backend before the NLP goes to the backup solver (IPOPT).
+SQP_MAX_STEPS = 30
 #: Environment variables: ``QUADLIB_JIT_DIR`` (compile cache folder) and ``QUADLIB_NO_JIT=1`` (never compile).
 JIT_DIR_ENV, NO_JIT_ENV = "QUADLIB_JIT_DIR", "QUADLIB_NO_JIT"
 JIT_FLAGS = ("-O2", "-fPIC", "-shared")
@@ -969,6 +1053,78 @@ def compile_function(fn: ca.Function) -> tuple[ca.Function, str]:
         return ca.external(fn.name(), str(lib)), how
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         return fn, f"vm: {type(exc).__name__}: {str(exc)[:200]}"
+
+
+class BufferedCall:
+    """Evaluate a CasADi function on fixed NumPy arrays in place (CasADi's buffer interface).
+
+    ``inputs``/``outputs`` are C-contiguous float arrays with the functions's numbers of nonzeros; the
+    function reads and writes them directly (no conversion per call).  Falls back to ordinary calls when
+    the buffer interface is not available.
+    """
+
+    def __init__(self, fn: ca.Function, inputs: list[np.ndarray], outputs: list[np.ndarray]) -> None:
+        for i, a in enumerate(inputs):
+            _check_size(f"{fn.name()} input {i}", (a.size,), (fn.nnz_in(i),))
+        for i, a in enumerate(outputs):
+            _check_size(f"{fn.name()} output {i}", (a.size,), (fn.nnz_out(i),))
+        self.fn, self._ins, self._outs = fn, inputs, outputs
+        try:
+            buf, self._trigger = fn.buffer()
+            for i, a in enumerate(inputs):
+                buf.set_arg(i, memoryview(a.reshape(-1)))
+            for i, a in enumerate(outputs):
+                buf.set_res(i, memoryview(a.reshape(-1)))
+            self._buffer = buf
+        except (AttributeError, RuntimeError, TypeError, NotImplementedError):
+            self._buffer = None
+
+    def __call__(self) -> bool:
+        """Evaluate; ``False`` if the function reported an error."""
+        if self._buffer is not None:
+            self._trigger()
+            return self._buffer.ret() == 0
+        res = self.fn(*[a.reshape(-1) for a in self._ins])
+        res = res if isinstance(res, (list, tuple)) else [res]
+        for out, r in zip(self._outs, res):
+            out.reshape(-1)[:] = np.asarray(r).ravel()
+        return True
+
+
+class MeritFunction:
+    """Exact-penalty merit of the SQP line search: ``J_N(w)``, ``||g(w)||_1`` and ``grad J_N(w)' dw``.
+
+    One compiled function (the dynamics mapped over the N stages); ``w``, ``p``, ``dw`` are input buffers,
+    ``out = [J, ||g||_1, grad J' dw]`` the output buffer.
+    """
+
+    def __init__(self, f_d: ca.Function, Q, R, u_ref, horizon: int, jit: bool) -> None:
+        nx, nu, N = N_STATES, N_INPUTS, horizon
+        n_w = nx * (N + 1) + nu * N
+        W, Pp, DW = ca.MX.sym("w", n_w), ca.MX.sym("p", nx * (N + 2)), ca.MX.sym("dw", n_w)
+        Z = ca.reshape(W[:(nx + nu) * N], nx + nu, N)
+        X, U, XN = Z[:nx, :], Z[nx:, :], W[(nx + nu) * N:]
+        DZ = ca.reshape(DW[:(nx + nu) * N], nx + nu, N)
+        gaps = ca.horzcat(X[:, 1:], XN) - f_d.map(N)(X, U)                 # (4.48)
+        g1 = ca.sum1(ca.sum2(ca.fabs(gaps))) + ca.sum1(ca.fabs(X[:, 0] - Pp[:nx]))   # + (4.49)
+        E, V = X - ca.reshape(Pp[nx:], nx, N + 1)[:, :N], U - ca.DM(np.asarray(u_ref, float))
+        Qd, Rd = ca.DM(np.asarray(Q, float)), ca.DM(np.asarray(R, float))
+        J = ca.dot(ca.sum2(E * E), Qd) + ca.dot(ca.sum2(V * V), Rd)
+        dJ = 2 * ca.dot(ca.sum2(E * DZ[:nx, :]), Qd) + 2 * ca.dot(ca.sum2(V * DZ[nx:, :]), Rd)
+        fn = ca.Function("nmpc_merit", [W, Pp, DW], [ca.vertcat(J, g1, dJ)])
+        self.function, self.how = compile_function(fn) if jit else (fn, "vm: jit=False")
+        self.w, self.p, self.dw, self.out = np.zeros(n_w), np.zeros(nx * (N + 2)), np.zeros(n_w), np.zeros(3)
+        self._call = BufferedCall(self.function, [self.w, self.p, self.dw], [self.out])
+
+    def __call__(self, w: np.ndarray, dw: np.ndarray | None = None) -> tuple[float, float, float]:
+        self.w[:] = w
+        if dw is None:
+            self.dw[:] = 0.0
+        else:
+            self.dw[:] = dw
+        if not self._call():
+            return math.nan, math.nan, math.nan
+        return float(self.out[0]), float(self.out[1]), float(self.out[2])
 
 
 class RiccatiKernel:
@@ -1100,27 +1256,12 @@ class RiccatiKernel:
         self.lam = np.zeros((N, nx))
         self.w_new, self.costate, self.nu = np.zeros(n_w), np.zeros((N + 1, nx)), np.zeros((N, nu))
         self.cost = np.zeros(1)
-        ins_np = [self.w, self.p, self.free, self.fix] + ([self.lam] if exact_hessian else [])
-        outs_np = [self.w_new, self.costate, self.nu, self.cost]
-        try:
-            buf, self._trigger = self.function.buffer()
-            for i, a in enumerate(ins_np):
-                buf.set_arg(i, memoryview(a.reshape(-1)))
-            for i, a in enumerate(outs_np):
-                buf.set_res(i, memoryview(a.reshape(-1)))
-            self._buffer = buf
-        except (AttributeError, RuntimeError, TypeError):    # no buffer API: ordinary calls
-            self._buffer = None
-        self._ins, self._outs = ins_np, outs_np
+        self._call = BufferedCall(self.function, [self.w, self.p, self.free, self.fix]
+                                  + ([self.lam] if exact_hessian else []),
+                                  [self.w_new, self.costate, self.nu, self.cost])
 
     def __call__(self) -> bool:
         """Solve with the current input buffers; ``True`` if the outputs are finite."""
-        if self._buffer is not None:
-            self._trigger()
-            if self._buffer.ret() != 0:
-                return False
-        else:
-            res = self.function(*[a.reshape(-1) for a in self._ins])
-            for out, r in zip(self._outs, res):
-                out.reshape(-1)[:] = np.asarray(r).ravel()
+        if not self._call():
+            return False
         return bool(np.isfinite(self.w_new).all() and np.isfinite(self.costate).all())
