@@ -112,8 +112,13 @@ IPOPT_COLD_OPTIONS = {"print_level": 0, "sb": "yes"}
 #: barrier parameter and tight bound pushes (measured: ~3-5 iterations instead of ~14 at N = 100).
 IPOPT_WARM_OPTIONS = {"warm_start_init_point": "yes", "mu_init": 1e-6, "warm_start_bound_push": 1e-6,
                       "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6}
-#: FATROP options added for warm-started solves (FATROP takes no dual guess through CasADi).
-FATROP_WARM_OPTIONS = {"mu_init": 1e-5, "bound_push": 1e-4}
+#: FATROP options added for warm-started solves.  FATROP takes no dual guess through CasADi, so its bound
+#: multipliers start far from the (mostly inactive) optimum and the fraction-to-boundary rule limits how
+#: fast they can shrink; starting the barrier at (almost) zero and pushing the shifted primal guess only
+#: 1e-10 into the bounds lets the warm solve converge in 3 iterations instead of 9 (measured at N = 100 on
+#: the chapter-4 closed loop: first control within 3e-9 of IPOPT's).  A warm solve that fails is retried
+#: once with the cold options (robust barrier) before it counts as a failure.
+FATROP_WARM_OPTIONS = {"mu_init": 1e-16, "bound_push": 1e-10, "bound_frac": 1e-10}
 
 
 def available_backends() -> tuple[str, ...]:
@@ -341,6 +346,8 @@ class NMPC:
         self._build_bounds()
         self._build_solvers()
         self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+        #: NLP backends: warm solves retried with the cold options (FATROP only).
+        self.nlp_stats = {"warm_retries": 0}
         self.reset()
 
     # ---------------------------------------------------------------------------------------------
@@ -517,8 +524,9 @@ class NMPC:
         self._costate: np.ndarray | None = None     # RTI/SQP: costates lambda_0..lambda_N (N+1, 12)
         for key in self.counters:
             self.counters[key] = 0
-        for key in getattr(self, "qp_stats", {}):
-            self.qp_stats[key] = 0
+        for stats in (getattr(self, "qp_stats", {}), getattr(self, "nlp_stats", {})):
+            for key in stats:
+                stats[key] = 0
 
     def _shift_w(self, w: np.ndarray) -> np.ndarray:
         """Decision vector shifted by one stage, last state and control doubled, (4.57)-(4.59)."""
@@ -608,6 +616,14 @@ class NMPC:
             error = None
         except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
             sol, error = None, exc
+        if (warm and self.settings.backend == "fatrop"
+                and (error is not None or not bool(solver.stats().get("success", False)))):
+            self.nlp_stats["warm_retries"] += 1          # robust retry: cold barrier from the shifted plan
+            solver = self._solver_cold
+            try:
+                sol, error = solver(**args), None
+            except RuntimeError as exc:
+                sol, error = None, exc
         if error is not None:
             return self._fallback(shifted, x0, "solver exception", 0, t_start, detail=str(error))
         stats = solver.stats()
