@@ -53,29 +53,25 @@ def finite_array(name: str, value: Any, shape: tuple[int, ...] | None = None) ->
     return arr
 
 
-def spd_matrix(name: str, value: Any, n: int) -> np.ndarray:
-    """Accept a length-n diagonal or an n-by-n matrix; require symmetric positive definite."""
+def _symmetric_matrix(name: str, value: Any, n: int, strict: bool) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 1:
         arr = np.diag(finite_array(name, arr, (n,)))
     arr = finite_array(name, arr, (n, n))
     if not np.allclose(arr, arr.T, atol=1e-12):
         raise ValueError(f"{name} must be symmetric")
-    eig = np.linalg.eigvalsh(arr)
-    if eig.min() <= 0.0:
-        raise ValueError(f"{name} must be positive definite, smallest eigenvalue is {eig.min():.3g}")
+    smallest = np.linalg.eigvalsh(arr).min()
+    if (smallest <= 0.0) if strict else (smallest < -1e-12):
+        kind = "positive definite" if strict else "positive semi-definite"
+        raise ValueError(f"{name} must be {kind}, smallest eigenvalue is {smallest:.3g}")
     return arr
+
+
+def spd_matrix(name: str, value: Any, n: int) -> np.ndarray:
+    """Accept a length-n diagonal or an n-by-n matrix; require symmetric positive definite."""
+    return _symmetric_matrix(name, value, n, strict=True)
 
 
 def psd_matrix(name: str, value: Any, n: int) -> np.ndarray:
     """Like :func:`spd_matrix` but allow zero eigenvalues (e.g. a weight of 0 on a state)."""
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 1:
-        arr = np.diag(finite_array(name, arr, (n,)))
-    arr = finite_array(name, arr, (n, n))
-    if not np.allclose(arr, arr.T, atol=1e-12):
-        raise ValueError(f"{name} must be symmetric")
-    eig = np.linalg.eigvalsh(arr)
-    if eig.min() < -1e-12:
-        raise ValueError(f"{name} must be positive semi-definite, smallest eigenvalue is {eig.min():.3g}")
-    return arr
+    return _symmetric_matrix(name, value, n, strict=False)
