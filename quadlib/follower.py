@@ -44,7 +44,7 @@ import numpy as np
 
 from quadlib._validate import finite_array, non_negative, positive, positive_int
 from quadlib.formation import FormationGeometry, V, pd_follower_reference
-from quadlib.ga import COST_TERMS, DIVERGED_COST, GAConfig, run_ga
+from quadlib.ga import COST_TERMS, DIVERGED_COST, GAConfig, run_ga, validate_ga_settings
 from quadlib.model import SingularityError, State, euler_rates, plant_step, plant_substeps
 from quadlib.params import InputLimits, QuadParams
 from quadlib.pd import CascadePD, PDGains
@@ -288,23 +288,8 @@ class FollowerGAConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        positive_int("FollowerGAConfig.generations", self.generations)
-        positive_int("FollowerGAConfig.population", self.population, minimum=2)
-        for name in ("w1", "w2"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"FollowerGAConfig.{name} must lie in [0, 1], got {v}")
-        if abs(self.w1 + self.w2 - 1.0) > 1e-12:
-            raise ValueError(f"FollowerGAConfig.w1 + w2 must equal 1 (section 5.2.2.4), got {self.w1} + {self.w2}")
-        positive("FollowerGAConfig.t_final", self.t_final)
-        positive("FollowerGAConfig.dt", self.dt)
-        lo = finite_array("FollowerGAConfig.lower", self.lower, (len(FOLLOWER_GAIN_NAMES),))
-        hi = finite_array("FollowerGAConfig.upper", self.upper, (len(FOLLOWER_GAIN_NAMES),))
-        if np.any(lo < 0) or np.any(hi <= lo):
-            raise ValueError(f"FollowerGAConfig bounds must satisfy 0 <= lower < upper, got lower={lo}, upper={hi}")
+        validate_ga_settings(self, "FollowerGAConfig", len(FOLLOWER_GAIN_NAMES), "section 5.2.2.4")
         positive_int("FollowerGAConfig.follower", self.follower, minimum=0)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"FollowerGAConfig.seed must be a non-negative integer, got {self.seed!r}")
 
 
 @dataclass(frozen=True)

@@ -59,22 +59,27 @@ class GAConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        positive_int("GAConfig.generations", self.generations)
-        positive_int("GAConfig.population", self.population, minimum=2)
-        for name in ("w1", "w2"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"GAConfig.{name} must lie in [0, 1], got {v}")
-        if abs(self.w1 + self.w2 - 1.0) > 1e-12:
-            raise ValueError(f"GAConfig.w1 + w2 must equal 1 (section 4.2.3.1), got {self.w1} + {self.w2}")
-        positive("GAConfig.t_final", self.t_final)
-        positive("GAConfig.dt", self.dt)
-        lo = finite_array("GAConfig.lower", self.lower, (len(FREE_GAIN_NAMES),))
-        hi = finite_array("GAConfig.upper", self.upper, (len(FREE_GAIN_NAMES),))
-        if np.any(lo < 0) or np.any(hi <= lo):
-            raise ValueError(f"GAConfig bounds must satisfy 0 <= lower < upper, got lower={lo}, upper={hi}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"GAConfig.seed must be a non-negative integer, got {self.seed!r}")
+        validate_ga_settings(self, "GAConfig", len(FREE_GAIN_NAMES), "section 4.2.3.1")
+
+
+def validate_ga_settings(cfg, name: str, n_gains: int, section: str) -> None:
+    """Checks shared by the leader's and the followers' GA settings (``generations`` ... ``seed``)."""
+    positive_int(f"{name}.generations", cfg.generations)
+    positive_int(f"{name}.population", cfg.population, minimum=2)
+    for weight in ("w1", "w2"):
+        v = getattr(cfg, weight)
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{name}.{weight} must lie in [0, 1], got {v}")
+    if abs(cfg.w1 + cfg.w2 - 1.0) > 1e-12:
+        raise ValueError(f"{name}.w1 + w2 must equal 1 ({section}), got {cfg.w1} + {cfg.w2}")
+    positive(f"{name}.t_final", cfg.t_final)
+    positive(f"{name}.dt", cfg.dt)
+    lo = finite_array(f"{name}.lower", cfg.lower, (n_gains,))
+    hi = finite_array(f"{name}.upper", cfg.upper, (n_gains,))
+    if np.any(lo < 0) or np.any(hi <= lo):
+        raise ValueError(f"{name} bounds must satisfy 0 <= lower < upper, got lower={lo}, upper={hi}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, (int, np.integer)) or cfg.seed < 0:
+        raise ValueError(f"{name}.seed must be a non-negative integer, got {cfg.seed!r}")
 
 
 def cost_terms(gains, reference, x0, config: GAConfig, params: QuadParams = QuadParams(),
