@@ -1,4 +1,4 @@
-"""Multiple-shooting NMPC of thesis section 4.3, eqs. (4.33)-(4.62), with three solver backends.
+"""Multiple-shooting NMPC of thesis section 4.3, eqs. (4.33)-(4.62), with four solver backends.
 
 The optimal control problem solved every control period k is the NLP (4.53)/(4.54):
 
@@ -39,30 +39,50 @@ Choices where the thesis is silent or inconsistent (also surfaced in :class:`NMP
   well only makes the NLP infeasible whenever a (noisy, estimated) feedback tilt exceeds the bound, so the
   tilt bounds are applied to X_1..X_N.
 
-Backends (``NMPCSettings.backend``):
+Backends (``NMPCSettings.backend``; all solve this same NLP, built from the same model):
 
-* ``'ipopt'``: the thesis's interior-point solver (MUMPS).  Warm start: primal shift (4.57)-(4.59) plus
-  shifted multipliers with ``warm_start_init_point`` and a small initial barrier (see
-  :data:`IPOPT_WARM_OPTIONS`; measured in the module tests and ``quadlib.bench``).
+* ``'ipopt'``: the thesis's interior-point solver (MUMPS), the reference.  Warm start: primal shift
+  (4.57)-(4.59) plus shifted multipliers with ``warm_start_init_point`` and a small initial barrier (see
+  :data:`IPOPT_WARM_OPTIONS`).
 * ``'fatrop'``: the same NLP solved by FATROP (structure-exploiting interior point, Riccati-based linear
   algebra) with the stage structure given explicitly (``structure_detection='manual'``).  FATROP's
-  CasADi interface takes only a primal initial guess; the warm solver uses a smaller initial barrier.
-* ``'rti'``: real-time iteration (one SQP step per control period, Diehl et al.).  The cost is a linear
-  least-squares term, so its Gauss-Newton Hessian is the exact, constant cost Hessian
-  ``blockdiag(2Q, 2R, ..., 2Q, 2R, 0)``; the dynamics are linearised at the shifted previous plan and
-  the resulting sparse QP is solved by a CasADi ``conic`` solver (``rti_qp_solver``).  Default PIQP
-  (sparse interior point): it was the fastest of the wheel's QP solvers on this problem and never failed
-  (N = 100, median per QP: PIQP ~5 ms, OSQP ~5-7 ms, HPIPM ~10 ms through CasADi's interface, which
-  bounds every variable; QRQP ~12 ms; PROXQP ~35 ms; FATROP's conic interface aborts on an internal
-  assertion).  The very first call (no previous plan) iterates the SQP to convergence (at most
-  ``max_iter`` steps), so that the real-time iterations start from a converged plan.
+  CasADi interface takes only a primal initial guess; see :data:`FATROP_WARM_OPTIONS` for the warm solve.
+* ``'rti'`` (default): real-time iteration (one SQP step per control period, Diehl et al.).  The cost is a
+  linear least-squares term, so its Gauss-Newton Hessian is the exact, constant cost Hessian
+  ``blockdiag(2Q, 2R, ..., 2Q, 2R, 0)``; the dynamics are linearised at the shifted previous plan and the
+  QP is solved by :class:`RiccatiKernel` (``rti_qp_solver='riccati'``): a Riccati recursion over the
+  stages with the active input bounds fixed by a primal-dual active-set loop (in the closed loop the
+  set is almost always empty: one Riccati solve per period), the whole linearisation + solve in ONE
+  C-compiled CasADi function called through CasADi's buffer interface.  QPs with an active tilt bound
+  (4.62), which the Riccati solver does not handle, go to the general sparse QP solver
+  ``fallback_qp_solver`` (PIQP).  The very first call (no previous plan) iterates the SQP (line search)
+  to convergence, so that the real-time iterations start from a converged plan.
+* ``'sqp'``: the same SQP iterated to convergence every period, with exact-Hessian (Newton) steps on the
+  Riccati kernel (Gauss-Newton when a Newton step is unusable) and an exact-penalty line search: the exact
+  NLP optimum (agrees with IPOPT to ~1e-8 in the closed loop).  When the Riccati solver does not apply
+  (an active tilt bound) or SQP does not converge within :data:`SQP_MAX_STEPS` steps, IPOPT solves the
+  NLP from the SQP iterate (``qp_stats['nlp_backups']``), so a success is always a converged solution.
 
-Performance (N = 100, chapter-4 scenario, 2-core machine, see :mod:`quadlib.bench`): median solve time per
-control period roughly IPOPT 10-17 ms (3-4 iterations warm, 15 cold), FATROP 10-12 ms (9 warm, 15 cold),
-RTI 6-9 ms; all far below the 50 ms period, so no code generation is used: JIT-compiling the N = 100 NLP
-with ``gcc -O1`` ran for more than 11 minutes and 5 GB of memory without finishing, while the function
-evaluations are only about a quarter of a FATROP solve.  No solver threads are configured (CasADi's
-bundled OpenBLAS/MUMPS use at most the 2 available cores).
+Profile of the previous RTI (N = 100, PIQP): ~6 ms per period, of which the QP solver ~5 ms, building the
+sparse Jacobian and converting it between NumPy and CasADi ~0.5 ms, the Jacobian evaluation itself
+~0.07 ms.  CasADi's HPIPM interface was no faster (it bounds every variable with +-1e8, allocates per call,
+takes no dual warm start: 15-30 iterations of ~0.4 ms).  The Riccati kernel exploits what the generic
+solvers cannot: A_j has 38 and B_j 6 nonzeros out of 144 and 48, Q and R are diagonal, and no input
+bound is active, so one solve is one backward and one forward sweep (~5 000 scalar operations per stage,
+compiled in ~2 s once, cached); passing buffers instead of arrays removes the conversion cost.
+
+Performance (N = 100, chapter-4 closed loop, this 2-core machine, ``python -m quadlib bench``; ratios of
+medians measured in one process): IPOPT ~11 ms (3.7 iterations), FATROP ~5 ms (3 iterations, 2.2x),
+RTI ~0.3 ms (35x, RMS closed-loop position difference from IPOPT 2e-5 m), SQP ~1 ms (3 Newton steps,
+12x, 1e-10 m).  Default backend: ``'rti'``, the fastest backend whose closed loop reproduces IPOPT's
+(2e-5 m RMS on the chapter-4 loop, 2e-3 m in the EKF formation, both under the 1 cm criterion); the
+thesis's IPOPT stays one parameter away (``backend='ipopt'``; the reproduction notebooks pin it), the
+exact ``'sqp'`` too.  Code generation is used only for the small kernels (Riccati solve, merit
+function; :func:`compile_function`), never for the whole NLP (JIT-compiling the N = 100 NLP with
+``gcc -O1`` ran for more than 11 minutes); without a C compiler the kernels run in CasADi's virtual
+machine (~2 ms per RTI step, same numbers).  No solver threads are configured (CasADi's bundled
+OpenBLAS/MUMPS use at most the 2 available cores; ``map`` over the stages stays serial: a stage costs
+~2 microseconds, less than a thread hand-off).
 
 Failure handling: a failed solve (solver reports failure, raises, or returns non-finite numbers; or a
 non-finite feedback state) never applies its result.  The controller applies the first control of the
@@ -175,7 +195,7 @@ class NMPCSettings:
     Q: tuple[float, ...] = Q_TABLE_4_4
     R: tuple[float, ...] = R_TABLE_4_4
     integrator: str = "euler"
-    backend: str = "ipopt"
+    backend: str = "rti"
     max_iter: int = 200
     tol: float = 1e-8
     warm_start: bool = True
@@ -504,6 +524,7 @@ class NMPC:
             N = s.horizon
             self._u_lo = np.tile(self.limits.u_min, (N, 1))
             self._u_hi = np.tile(self.limits.u_max, (N, 1))
+            self._tilt_index = lay.x[1:][:, list(TILT_STATES)].ravel()
         #: Merit function of the line search of the converging SQP iterations.
         self.merit = MeritFunction(self.f_d, s.Q, s.R, self._input_reference(), s.horizon, s.jit)
         #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
@@ -795,8 +816,12 @@ class NMPC:
         settled = False
         while n_qp < AS_MAX_SOLVES:
             free = active == 0
-            k.free[:] = free
-            k.fix[:] = np.where(active < 0, self._u_lo - U, np.where(active > 0, self._u_hi - U, 0.0))
+            if free.all():                                   # the usual case: no input on a bound
+                k.free.fill(1.0)
+                k.fix.fill(0.0)
+            else:
+                k.free[:] = free
+                k.fix[:] = np.where(active < 0, self._u_lo - U, np.where(active > 0, self._u_hi - U, 0.0))
             n_qp += 1
             self.qp_stats["riccati_solves"] += 1
             if not k():
@@ -816,12 +841,12 @@ class NMPC:
             active[add_lo], active[add_hi], active[drop] = -1, 1, 0
         if not settled:
             return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp, allow_conic)
-        tilt = k.w_new[lay.x[1:][:, list(TILT_STATES)]]
-        if np.any(np.abs(tilt) > lim.tilt_ref_max + AS_TOL):     # a state bound (4.62): general QP
+        if np.max(np.abs(k.w_new[self._tilt_index])) > lim.tilt_ref_max + AS_TOL:   # (4.62) active: general QP
             return self._conic_step(w, p, self.settings.fallback_qp_solver, n_qp, allow_conic)
         w_new = k.w_new.copy()
         lam_x = np.zeros(lay.n_w)
-        lam_x[lay.u] = np.where(active != 0, k.nu, 0.0)
+        if not free.all():
+            lam_x[lay.u] = np.where(active != 0, k.nu, 0.0)
         return True, w_new, active, k.costate.copy(), lam_x, n_qp, "QP solved (riccati)", float(k.cost[0])
 
     def _conic_step(self, w: np.ndarray, p: np.ndarray, solver: str, n_before: int = 0, allow: bool = True):
@@ -971,7 +996,8 @@ AS_MAX_SOLVES = 20
 LS_FULL_STEP, LS_ARMIJO, LS_ALPHA_MIN = 1e-6, 1e-4, 1e-6
 #: Largest number of SQP steps of the ``'sqp'`` backend before the NLP goes to the backup solver (IPOPT).
 SQP_MAX_STEPS = 30
-#: Environment variables: ``QUADLIB_JIT_DIR`` (compile cache folder) and ``QUADLIB_NO_JIT=1`` (never compile).
+#: Environment variables: ``QUADLIB_JIT_DIR`` (compile cache folder, see :func:`jit_cache_dir`) and
+#: ``QUADLIB_NO_JIT=1`` (never compile).
 JIT_DIR_ENV, NO_JIT_ENV = "QUADLIB_JIT_DIR", "QUADLIB_NO_JIT"
 JIT_FLAGS = ("-O2", "-fPIC", "-shared")
 
@@ -1026,12 +1052,25 @@ def _back_substitute(L: ca.SX, Y: ca.SX) -> ca.SX:
 
 
 def jit_cache_dir() -> Path:
-    """Folder of the compiled kernels: ``$QUADLIB_JIT_DIR``, else ``results/cache/jit`` (git-ignored)."""
+    """Folder of the compiled kernels: ``$QUADLIB_JIT_DIR``, else ``<system temp>/quadlib-jit-<uid>``.
+
+    Outside the repository on purpose (nothing to commit, nothing for the pipeline's staging copy of
+    ``results/`` to carry around); a reboot only costs a recompilation (a few seconds per configuration).
+    """
     env = os.environ.get(JIT_DIR_ENV)
     if env:
         return Path(env)
-    from quadlib.paths import RESULTS_DIR
-    return RESULTS_DIR / "cache" / "jit"
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return Path(tempfile.gettempdir()) / f"quadlib-jit-{uid}"
+
+
+def _private_folder(folder: Path) -> bool:
+    """Create ``folder`` (mode 700) if needed; ``True`` if it is ours and nobody else can write to it."""
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = folder.stat()
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return False
+    return not (st.st_mode & 0o022)
 
 
 def compile_function(fn: ca.Function) -> tuple[ca.Function, str]:
@@ -1055,8 +1094,9 @@ def compile_function(fn: ca.Function) -> tuple[ca.Function, str]:
     lib = folder / f"{fn.name()}_{key}.so"
     how = "cached"
     try:
+        if not _private_folder(folder):                   # never load code others could have planted
+            return fn, f"vm: cache folder {folder} is not private to this user"
         if not lib.exists():
-            folder.mkdir(parents=True, exist_ok=True)
             with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
                 c_file, so_tmp = Path(tmp) / f"{fn.name()}.c", Path(tmp) / "lib.so"
                 c_file.write_text(src)

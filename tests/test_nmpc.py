@@ -1,14 +1,16 @@
 """Tests of the multiple-shooting NMPC (thesis section 4.3) and its backends.
 
-Short horizons (N = 20) where the thesis's N = 100 is not the point; the backend-agreement test uses N = 100.
+Short horizons (N = 20) where the thesis's N = 100 is not the point; the backend-agreement tests use N = 100.
+No wall-clock thresholds (speed is measured by ``python -m quadlib bench``); iteration counts are asserted
+where they are the point (warm starts).
 """
 import casadi as ca
 import numpy as np
 import pytest
 
 from quadlib.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input, plant_step
-from quadlib.nmpc import (BACKENDS, NMPC, NMPCController, NMPCSettings, Q_TABLE_4_4, available_backends,
-                          shift_stages)
+from quadlib.nmpc import (BACKENDS, NMPC, NMPCController, NMPCSettings, Q_TABLE_4_4, RiccatiKernel,
+                          available_backends, compile_function, shift_stages)
 from quadlib.params import InputLimits, QuadParams
 from quadlib.pd import CascadePD, PDGains
 from quadlib.reference import chapter4_reference
@@ -48,7 +50,10 @@ def test_defaults_are_table_4_4():
     s = NMPCSettings()
     assert (s.dt, s.horizon, s.horizon_s) == (0.05, 100, pytest.approx(5.0))
     assert s.Q == (1.0,) * 11 + (0.0,) and s.Q[State.R] == 0.0 and s.Q == Q_TABLE_4_4
-    assert s.R == (1.0,) * 4 and (s.integrator, s.backend) == ("euler", "ipopt")
+    assert s.R == (1.0,) * 4 and s.integrator == "euler"
+    # the default backend is the fastest whose closed loop reproduces IPOPT's (see the module docstring and
+    # test_rti_is_stable_and_tracks_close_to_ipopt); the thesis's IPOPT is one parameter away
+    assert s.backend == "rti" and s.rti_qp_solver == "riccati" and NMPCSettings(backend="ipopt").backend == "ipopt"
 
 
 def test_layout_sizes_and_stagewise_order(nmpc_short):
@@ -62,9 +67,10 @@ def test_layout_sizes_and_stagewise_order(nmpc_short):
     assert nmpc_short.lbw.shape == (lay.n_w,) and nmpc_short.lbg.shape == (lay.n_g,)
 
 
-@pytest.mark.parametrize("integrator", ["euler", "rk4"])
-def test_first_solution_satisfies_constraints_and_bounds(reference, integrator):
-    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, integrator=integrator))
+@pytest.mark.parametrize("backend, integrator", [("ipopt", "euler"), ("ipopt", "rk4"), ("rti", "euler"),
+                                                  ("sqp", "euler"), ("sqp", "rk4"), ("fatrop", "euler")])
+def test_first_solution_satisfies_constraints_and_bounds(reference, backend, integrator):
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, integrator=integrator, backend=backend))
     x0 = x0_chapter4()
     sol = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
     assert sol.success and not sol.fallback and sol.iterations > 0 and sol.solve_time > 0
@@ -90,8 +96,9 @@ def test_first_solution_satisfies_constraints_and_bounds(reference, integrator):
     assert np.max(np.abs(sol.U[-1, 1:])) <= 1e-6
 
 
-def test_tilt_thrust_and_moment_bounds_become_active_far_from_the_reference(reference):
-    nmpc = NMPC(NMPCSettings(horizon=N_SHORT))
+@pytest.mark.parametrize("backend", ["ipopt", "sqp", "rti"])
+def test_tilt_thrust_and_moment_bounds_become_active_far_from_the_reference(reference, backend):
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend=backend))
     x0 = np.zeros(N_STATES)
     x0[State.X], x0[State.XDOT] = -5.0, -10.0   # 5 m behind the reference and flying away at 10 m/s
     sol = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
@@ -126,11 +133,14 @@ def test_closed_loop_respects_input_bounds_and_records_predictions(reference):
     assert ctrl.predictions == [] and ctrl.nmpc._plan_w is None
 
 
-def test_warm_start_reduces_iterations(reference):
+@pytest.mark.parametrize("backend", ["ipopt", "fatrop", "rti"])
+def test_warm_start_reduces_iterations(reference, backend):
+    # (not 'sqp': its Newton steps converge from the cold guess in as few steps at N = 20 -- 4 -- as from the
+    # shifted plan, whose tail (the doubled last stage) is far from the new optimum; at N = 100 warm takes 3)
     x0 = x0_chapter4()
     iters = {}
     for warm in (True, False):
-        nmpc = NMPC(NMPCSettings(horizon=N_SHORT, warm_start=warm))
+        nmpc = NMPC(NMPCSettings(horizon=N_SHORT, warm_start=warm, backend=backend))
         first = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
         x1 = plant_step(x0, first.u, DT, QuadParams())
         second = nmpc.solve(x1, ref_horizon(reference, DT, N_SHORT))
@@ -150,20 +160,142 @@ def test_fatrop_matches_ipopt_on_the_first_solve(reference):
     assert sols["fatrop"].cost == pytest.approx(sols["ipopt"].cost, rel=1e-7)
 
 
-def test_rti_is_stable_and_tracks_close_to_ipopt(reference):
-    assert "rti" in available_backends()
+@pytest.fixture(scope="module")
+def closed_loops(reference):
+    """40 periods of the chapter-4 loop (N = 20) per backend (and the RTI with the general QP solver)."""
     runs = {}
-    for backend in ("ipopt", "rti"):
-        ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT, backend=backend)), reference)
-        runs[backend] = run_closed_loop(ctrl, reference, x0_chapter4(), 40 * DT, DT)
-    rti, ipopt = runs["rti"], runs["ipopt"]
+    for name, kw in (("ipopt", {}), ("rti", {}), ("sqp", {}), ("fatrop", {}), ("rti:piqp", {"rti_qp_solver": "piqp"})):
+        nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend=name.split(":")[0], **kw))
+        runs[name] = (run_closed_loop(NMPCController(nmpc, reference), reference, x0_chapter4(), 40 * DT, DT), nmpc)
+    return runs
+
+
+@pytest.mark.parametrize("name", ["rti", "rti:piqp"])
+def test_rti_is_stable_and_tracks_close_to_ipopt(closed_loops, name):
+    assert "rti" in available_backends()
+    (rti, nmpc), ipopt = closed_loops[name], closed_loops["ipopt"][0]
     assert rti.counters["nmpc_failures"] == 0 and np.all(rti.info["success"])
     assert np.all(rti.info["iterations"][1:] == 1)      # one SQP step per control period after the first
     assert np.all(rti.u >= LIM.u_min) and np.all(rti.u <= LIM.u_max)
-    assert np.max(np.abs(rti.x[:, POSITION] - ipopt.x[:, POSITION])) < 1e-3
+    assert np.max(np.abs(rti.x[:, POSITION] - ipopt.x[:, POSITION])) < 1e-3      # well within 1 cm
     assert np.max(np.abs(rti.u - ipopt.u)) < 5e-2
     err = np.linalg.norm(rti.x[:, POSITION] - rti.x_ref[:, POSITION], axis=1)
     assert np.max(err) <= err[0] + 1e-9 and err[-1] < 0.6 * err[0]   # converging, not drifting away
+    if name == "rti":                                   # the Riccati QP did every step, no general QP needed
+        assert nmpc.kernel is not None and nmpc.qp_stats["conic_fallbacks"] == 0
+        assert nmpc.qp_stats["riccati_solves"] >= 40
+
+
+def test_riccati_and_general_qp_give_the_same_rti_closed_loop(closed_loops):
+    a, b = closed_loops["rti"][0], closed_loops["rti:piqp"][0]
+    assert np.max(np.abs(a.x - b.x)) < 1e-6 and np.max(np.abs(a.u - b.u)) < 1e-5
+
+
+@pytest.mark.parametrize("name", ["sqp", "fatrop"])
+def test_exact_backends_reproduce_the_ipopt_closed_loop(closed_loops, name):
+    (r, nmpc), ipopt = closed_loops[name], closed_loops["ipopt"][0]
+    assert r.counters["nmpc_failures"] == 0 and np.all(r.info["success"])
+    assert np.max(np.abs(r.x[:, POSITION] - ipopt.x[:, POSITION])) < 1e-6
+    assert np.max(np.abs(r.u - ipopt.u)) < 1e-5
+    assert np.max(r.info["iterations"][1:]) <= 5        # warm started: a few Newton / interior-point steps
+    if name == "sqp":
+        assert nmpc.qp_stats["nlp_backups"] == 0 and nmpc.qp_stats["conic_fallbacks"] == 0
+    else:
+        assert nmpc.nlp_stats["warm_retries"] == 0
+
+
+def test_sqp_matches_ipopt_optimum_and_multipliers_at_n100(reference):
+    N = 100
+    x0, xr = x0_chapter4(), ref_horizon(reference, 0.0, N)
+    ip, sq = NMPC(NMPCSettings(horizon=N, backend="ipopt")), NMPC(NMPCSettings(horizon=N, backend="sqp"))
+    a, b = ip.solve(x0, xr), sq.solve(x0, xr)
+    assert a.success and b.success and b.status == "QP solved (riccati)"
+    assert np.max(np.abs(a.u - b.u)) <= 1e-5 and b.cost == pytest.approx(a.cost, rel=1e-7)
+    # the Riccati costates are the NLP's multipliers of the dynamics (CasADi sign convention)
+    assert np.max(np.abs(sq._lam_g - ip._lam_g)) <= 1e-4 * (1 + np.max(np.abs(ip._lam_g)))
+
+
+def test_riccati_step_equals_a_general_qp_solver_with_active_input_bounds(reference):
+    """One SQP step from the cold guess far below and yawed away from the reference: thrust and yaw moment
+    saturate (the active set is non-trivial), tilt stays free.  The Riccati step with its active-set loop and
+    the exact active-set QP solver QRQP (same Gauss-Newton QP) give the same step and multipliers."""
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend="rti"))
+    x0 = x0_chapter4()
+    x0[State.Z], x0[State.PSI] = -3.0, 2.5
+    p = nmpc.parameter_vector(x0, ref_horizon(reference, 0.0, N_SHORT))
+    w = nmpc.cold_guess(x0)
+    no_active = np.zeros((N_SHORT, N_INPUTS), np.int8)
+    ok, w_ric, active, costate, lam_x, n_qp, status, _ = nmpc._qp_step(w, p, no_active,
+                                                                         np.zeros((N_SHORT + 1, N_STATES)), False)
+    assert ok and status == "QP solved (riccati)" and n_qp > 1 and np.count_nonzero(active) > 0
+    ref = NMPC(NMPCSettings(horizon=N_SHORT, backend="rti", rti_qp_solver="qrqp"))
+    ok2, w_qr, active_qr, costate_qr, lam_x_qr, *_ = ref._qp_step(w, p, no_active, np.zeros((N_SHORT + 1, N_STATES)),
+                                                                False)
+    assert ok2
+    assert np.max(np.abs(w_ric - w_qr)) < 1e-8
+    assert np.array_equal(active, active_qr)
+    assert np.max(np.abs(costate - costate_qr)) < 1e-6 * (1 + np.max(np.abs(costate_qr)))
+    assert np.max(np.abs(lam_x[nmpc.layout.u] - lam_x_qr[nmpc.layout.u])) < 1e-6
+
+
+def test_sqp_with_an_active_tilt_bound_is_solved_by_the_ipopt_backup(reference):
+    x0 = np.zeros(N_STATES)
+    x0[State.X], x0[State.XDOT] = -5.0, -10.0
+    xr = ref_horizon(reference, 0.0, N_SHORT)
+    a = NMPC(NMPCSettings(horizon=N_SHORT, backend="ipopt")).solve(x0, xr)
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend="sqp"))
+    b = nmpc.solve(x0, xr)
+    assert b.success and "ipopt backup" in b.status and nmpc.qp_stats["nlp_backups"] == 1
+    assert np.max(np.abs(a.u - b.u)) < 1e-6
+
+
+def test_compiled_and_virtual_machine_kernels_agree(reference):
+    nmpc = NMPC(NMPCSettings(horizon=10, backend="sqp"))
+    x0 = x0_chapter4()
+    nmpc.solve(x0, ref_horizon(reference, 0.0, 10))
+    kernels = [RiccatiKernel(nmpc.f_d, Q_TABLE_4_4, (1.0,) * 4, np.zeros(4), 10, True, jit, "test_kernel")
+               for jit in (True, False)]
+    assert kernels[1].how == "vm: jit=False"
+    rng = np.random.default_rng(3)
+    free, fix = rng.random((10, 4)) > 0.2, 0.01 * rng.standard_normal((10, 4))
+    for k in kernels:
+        k.w[:] = nmpc._plan_w
+        k.p[:] = nmpc.parameter_vector(x0, ref_horizon(reference, 0.0, 10))
+        k.lam[:] = nmpc._costate[1:]
+        k.free[:], k.fix[:] = free, fix
+        assert k()
+    a, b = kernels
+    for name in ("w_new", "costate", "nu", "cost"):
+        assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-12), name
+
+
+def test_compilation_falls_back_cleanly_and_caches(reference, tmp_path, monkeypatch):
+    import casadi as ca
+
+    x = ca.SX.sym("x", 3)
+    fn = ca.Function("quadlib_test_fn", [x], [ca.sin(x) * 2])
+    monkeypatch.setenv("QUADLIB_JIT_DIR", str(tmp_path / "jit"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    f, how = compile_function(fn)
+    assert how.startswith("vm:") and f is fn
+    monkeypatch.setenv("QUADLIB_NO_JIT", "1")
+    assert compile_function(fn)[1] == "vm: QUADLIB_NO_JIT is set"
+    # the controller still works without a compiler (CasADi's virtual machine), with the same result
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend="rti"))
+    assert nmpc.kernel.how.startswith("vm:")
+    sol = nmpc.solve(x0_chapter4(), ref_horizon(reference, 0.0, N_SHORT))
+    assert sol.success and sol.status == "QP solved (riccati)"
+    monkeypatch.delenv("QUADLIB_NO_JIT")
+    monkeypatch.delenv("CC")
+    f1, how1 = compile_function(fn)
+    f2, how2 = compile_function(fn)
+    if how1.startswith("vm:"):
+        pytest.skip(f"no working C compiler here: {how1}")
+    assert (how1, how2) == ("compiled", "cached")
+    assert np.allclose(np.asarray(f2([0.1, 0.2, 0.3])).ravel(), 2 * np.sin([0.1, 0.2, 0.3]))
+    assert [p.suffix for p in (tmp_path / "jit").iterdir()] == [".so"]      # no build leftovers
+    assert ((tmp_path / "jit").stat().st_mode & 0o077) == 0                 # private cache folder
+    assert nmpc.solve(x0_chapter4(), ref_horizon(reference, DT, N_SHORT)).success
 
 
 def test_nmpc_beats_cascade_pd_on_x_y_and_shows_the_thrust_penalty_offset_on_z(reference):
@@ -202,8 +334,9 @@ def test_nmpc_beats_cascade_pd_on_x_y_and_shows_the_thrust_penalty_offset_on_z(r
 
 # --- failures -------------------------------------------------------------------------------------------
 
-def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(reference):
-    nmpc = NMPC(NMPCSettings(horizon=N_SHORT))
+@pytest.mark.parametrize("backend", ["ipopt", "rti", "sqp"])
+def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(reference, backend):
+    nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend=backend))
     x0 = x0_chapter4()
     good = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
     assert good.success
@@ -226,8 +359,9 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(reference)
     assert nmpc.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0}
 
 
-def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(reference):
-    ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT, max_iter=1)), reference)
+@pytest.mark.parametrize("backend", ["ipopt", "rti", "sqp"])
+def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(reference, backend):
+    ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT, max_iter=1, backend=backend)), reference)
     res = run_closed_loop(ctrl, reference, x0_chapter4(), 3 * DT, DT)
     assert res.counters == {"nmpc_failures": 3, "nmpc_fallbacks": 3}
     assert not np.any(res.info["success"]) and np.all(res.info["fallback"])
@@ -248,6 +382,8 @@ def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(refe
     ({"integrator": "rk45"}, r"integrator must be one of"),
     ({"max_iter": 0}, r"max_iter must be an integer >= 1"),
     ({"rti_qp_solver": "gurobi"}, r"rti_qp_solver must be one of"),
+    ({"fallback_qp_solver": "riccati"}, r"fallback_qp_solver must be one of"),
+    ({"jit": 1}, r"jit must be a bool"),
 ])
 def test_bad_settings_raise_helpful_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
