@@ -166,8 +166,9 @@ class NMPCSettings:
         (positive definite).  Table 4.4: ``diag(1,1,1,1)``.
     integrator : prediction model ``'euler'`` (thesis eq. 4.47) or ``'rk4'`` (one RK4 step per interval)
     backend : ``'ipopt'`` (thesis), ``'fatrop'`` (same NLP, structure-exploiting interior point),
-        ``'rti'`` (real-time iteration, one Gauss-Newton SQP step per control period) or ``'sqp'`` (the
-        same SQP iterated to convergence: exact-Hessian Newton steps, the exact NLP optimum)
+        ``'rti'`` (default: real-time iteration, one Gauss-Newton SQP step per control period; the fastest
+        backend whose closed loop reproduces IPOPT's, see the module docstring) or ``'sqp'`` (the same SQP
+        iterated to convergence: exact-Hessian Newton steps, the exact NLP optimum)
     max_iter : iteration limit of the NLP solver (default 200; IPOPT's own default is 3000, but a
         real-time controller prefers a counted fallback to a long solve); for ``'rti'`` the limit of SQP
         steps of the first (initialising) call, later calls take exactly one step; for ``'sqp'`` the limit
@@ -313,15 +314,17 @@ class NMPCSolution:
     u : (4,) control to apply now, U(k) of (4.34) [N, N m, N m, N m] (clipped to the bounds (4.61))
     U : (N, 4) planned controls P_U(k) of (4.34), rows = time
     X : (N+1, 12) predicted states P_X(k) of (4.36), transposed to rows = time
-    success : the solver converged (RTI: the QP was solved) and returned finite numbers
-    status : solver status string from the solver's own statistics (e.g. IPOPT ``'Solve_Succeeded'``), or
+    success : the solver converged (RTI: the QP was solved; SQP: the steps converged) with finite numbers
+    status : solver status string from the solver's own statistics (e.g. IPOPT ``'Solve_Succeeded'``;
+        RTI/SQP ``'QP solved (riccati)'``, ``'<status> (piqp fallback)'``, ``'<status> (ipopt backup)'``), or
         ``'non-finite feedback state'`` / ``'solver exception'`` for failures detected before/around the call
-    iterations : NLP iterations (RTI: SQP steps)
-    solve_time : wall time of the solver call(s) [s] (``time.perf_counter``)
+    iterations : NLP iterations (RTI/SQP: SQP steps, plus the backup solver's iterations if it ran)
+    solve_time : wall time of the whole :meth:`NMPC.solve` call [s] (``time.perf_counter``; checks, warm
+        start, solver(s), result -- the same measure for every backend)
     cost : optimal J_N of (4.42) (NaN when the solve failed)
     fallback : the returned plan is the shifted previous plan (or hover), not a new solution
-    qp_iterations : RTI only: iterations of the QP solver summed over the SQP steps (None when the QP
-        solver does not report them)
+    qp_iterations : RTI/SQP only: QP solves summed over the SQP steps (Riccati solves of the active-set
+        loop, or the general QP solver's iterations)
     detail : what the fallback did, or the exception message (empty for a normal solve)
     """
 
