@@ -346,15 +346,14 @@ def evaluate_targets(single: dict, formation: dict, default_backend: str) -> dic
     out = {}
     if "fatrop" in rows:
         f = rows["fatrop"]
-        out["fatrop_3x_at_ipopt_optimum"] = {
-            "speedup": f["speedup_vs_ipopt"], "first_control_diff": f["first_control_diff_vs_ipopt"],
-            "met": f["speedup_vs_ipopt"] >= T["fatrop_speedup"] and f["first_control_diff_vs_ipopt"] <= T["first_control_diff"]}
+        speed, du = f["speedup_vs_ipopt"], f["first_control_diff_vs_ipopt"]
+        out["fatrop_3x_at_ipopt_optimum"] = {"speedup": speed, "first_control_diff": du,
+                                             "met": speed >= T["fatrop_speedup"] and du <= T["first_control_diff"]}
     if "rti" in rows:
-        r = rows["rti"]
-        out["rti_10x_within_1cm"] = {"speedup": r["speedup_vs_ipopt"], "rms_m": r["rms_position_diff_vs_ipopt_m"],
-                                     "met": r["speedup_vs_ipopt"] >= T["rti_speedup"] and r["rms_position_diff_vs_ipopt_m"] <= T["rti_rms_m"],
-                                     "stretch_20x_met": r["speedup_vs_ipopt"] >= T["rti_speedup_stretch"]
-                                     and r["rms_position_diff_vs_ipopt_m"] <= T["rti_rms_m"]}
+        speed, rms = rows["rti"]["speedup_vs_ipopt"], rows["rti"]["rms_position_diff_vs_ipopt_m"]
+        out["rti_10x_within_1cm"] = {"speedup": speed, "rms_m": rms,
+                                     "met": speed >= T["rti_speedup"] and rms <= T["rti_rms_m"],
+                                     "stretch_20x_met": speed >= T["rti_speedup_stretch"] and rms <= T["rti_rms_m"]}
     exact = {b: rows[b] for b in ("fatrop", "sqp") if b in rows
              and rows[b]["first_control_diff_vs_ipopt"] <= T["first_control_diff"] and rows[b]["failures"] == 0}
     if exact:
@@ -399,7 +398,8 @@ def _print_tables(res: dict) -> None:
     if "backends" in f:
         print(f"\n(b) 3-quadrotor EKF + NMPC formation, {f['scenario']['t_final_s']:g} s simulated, "
               f"N = {f['scenario']['horizon']}")
-        print(f"{'backend':10s} {'wall [s]':>9s} {'RTF':>7s} {'step [ms]':>9s} {'solve med':>9s} {'NMPC %':>7s} {'fail':>4s}")
+        print(f"{'backend':10s} {'wall [s]':>9s} {'RTF':>7s} {'step [ms]':>9s} {'solve med':>9s} {'NMPC %':>7s} "
+              f"{'fail':>4s}")
         for b, r in f["backends"].items():
             print(f"{b:10s} {r['wall_s']:9.2f} {r['real_time_factor']:6.2f}x {r['step_ms']:9.2f} "
                   f"{r['median_solve_ms']:9.3f} {100 * r['nmpc_share']:6.1f}% {r['failures']:4d}")
@@ -409,12 +409,14 @@ def _print_tables(res: dict) -> None:
         for name in ("stable", "box_uniform"):
             r = g[name]
             print(f"  {name:12s} batched {r['batched_simulations_per_s']:7.1f} sims/s, one at a time "
-                  f"{r['single_simulations_per_s']:6.1f} sims/s ({r['batch_speedup']:.1f}x), diverged {r['diverged']}")
+                  f"{r['single_simulations_per_s']:6.1f} sims/s ({r['batch_speedup']:.1f}x), "
+                  f"diverged {r['diverged']}")
     lr = res.get("long_run", {})
     if "wall_s" in lr:
-        print(f"\n(d) long PD formation run, {lr['t_final_s']:g} s: finite={lr['finite']}, wall {lr['wall_s']:.1f} s, "
-              f"max formation error {lr['max_formation_error_second_half_m']:.3f} m (2nd half), RSS "
-              f"{lr['rss_before_mb']:.0f} -> {lr['rss_after_mb']:.0f} MB (result arrays {lr['result_arrays_mb']:.0f} MB)")
+        print(f"\n(d) long PD formation run, {lr['t_final_s']:g} s: finite={lr['finite']}, "
+              f"wall {lr['wall_s']:.1f} s, max formation error {lr['max_formation_error_second_half_m']:.3f} m "
+              f"(2nd half), RSS {lr['rss_before_mb']:.0f} -> {lr['rss_after_mb']:.0f} MB "
+              f"(result arrays {lr['result_arrays_mb']:.0f} MB)")
     elif "skipped" in lr:
         print(f"\n(d) long run: skipped ({lr['skipped']})")
     for name in ("single", "formation", "ga", "long_run"):
@@ -423,7 +425,8 @@ def _print_tables(res: dict) -> None:
     if res.get("targets"):
         print("\ntargets" + (" (quick mode: not the target configuration)" if res["mode"] == "quick" else ""))
         for name, t in res["targets"].items():
-            extra = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in t.items() if k != "met")
+            extra = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                              for k, v in t.items() if k != "met")
             print(f"  {'MET ' if t['met'] else 'not '} {name}: {extra}")
 
 
