@@ -439,6 +439,7 @@ def write_json_atomic(obj: dict, path: Path) -> Path:
         with os.fdopen(fd, "w") as fh:
             json.dump(obj, fh, indent=2, sort_keys=False, allow_nan=True)
             fh.write("\n")
+        os.chmod(tmp, 0o644)                          # mkstemp creates 0600; a results file is world-readable
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -74,6 +74,7 @@ def test_write_json_atomic_keeps_the_old_file_when_serialisation_fails(tmp_path)
         bench.write_json_atomic({"a": object()}, path)
     assert json.loads(path.read_text()) == {"a": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["b.json"]
+    assert path.stat().st_mode & 0o777 == 0o644
 
 
 def test_evaluate_targets_thresholds():
