@@ -380,14 +380,11 @@ def follower_reference_horizon(leader_prediction, x_follower, offset, dt: float,
     n1 = pred.shape[0]
     v_lx, v_ly, psidot_l = leader_motion(pred)                                       # (5.61)
     v_l = np.stack([v_lx, v_ly], axis=-1)
-    errors = np.empty((n1, N_ERRORS))
-    v_body = np.empty((n1, 3))
-    errors[0] = formation_error(pred[0], xf, lam_d, yaw_offset)                      # (5.14)-(5.16)
-    for j in range(n1):
-        v_body[j] = formation_velocity(errors[j], lam_d, v_l[j], psidot_l[j], k_diag, yaw_offset)   # (5.63)
-        if j + 1 < n1:
-            a, b = error_model(errors[j], lam_d, v_l[j], psidot_l[j], yaw_offset)
-            errors[j + 1] = errors[j] + dt * (a + b @ v_body[j])                     # (5.62), v := v^ref
+    e0 = formation_error(pred[0], xf, lam_d, yaw_offset)                             # (5.14)-(5.16)
+    # (5.62) with v := v^ref of (5.63) is e(k+j+1) = e(k+j) + T (-K e(k+j)), so e(k+j) = (I - T K)^j e(k):
+    # the closed form of the roll-out (tests compare it with iterating (5.62) literally)
+    errors = e0 * (1.0 - dt * k_diag) ** np.arange(n1)[:, None]
+    v_body = formation_velocity(errors, lam_d, v_l, psidot_l, k_diag, yaw_offset)    # (5.63), all j at once
 
     psi_l = pred[:, State.PSI]
     psi_f = psi_l + yaw_offset + errors[:, E.EPSI]

@@ -348,3 +348,24 @@ def test_prediction_based_nmpc_not_worse_than_naive():
         assert r.reference_horizons.shape == (100, 3, 21, 12)
         rms[mode] = r.formation_error_rms()
     assert np.all(rms["prediction"] <= rms["naive"]), rms
+
+
+def test_reference_horizon_closed_form_equals_iterating_5_62():
+    """The vectorised roll-out equals iterating (5.62) with v := v^ref step by step."""
+    from quadlib.formation import (error_model, follower_reference_horizon, formation_error, formation_velocity,
+                                   leader_motion)
+    rng = np.random.default_rng(7)
+    n1, dt, K, lam = 21, 0.05, np.array([1.0, 0.8, 1.2]), np.array([-2.0, 2.0])
+    pred = np.zeros((n1, 12))
+    pred[:, 0] = np.linspace(0, 1, n1); pred[:, 1] = np.linspace(0, 0.5, n1)
+    pred[:, 3], pred[:, 4] = 0.2, 0.1
+    pred[:, 8] = np.linspace(0, 0.3, n1); pred[:, 11] = 0.3
+    xf = rng.normal(size=12) * 0.5
+    h = follower_reference_horizon(pred, xf, lam, dt, K)
+    v_lx, v_ly, psidot = leader_motion(pred)
+    e = formation_error(pred[0], xf, lam, 0.0)
+    for j in range(n1):
+        v = formation_velocity(e, lam, np.array([v_lx[j], v_ly[j]]), psidot[j], K, 0.0)
+        assert np.allclose(h.errors[j], e, atol=1e-13) and np.allclose(h.v_body[j], v, atol=1e-12)
+        a, b = error_model(e, lam, np.array([v_lx[j], v_ly[j]]), psidot[j], 0.0)
+        e = e + dt * (a + b @ v)
