@@ -185,18 +185,19 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
         ok = all(abs(d - target) / target < 0.05 for d in _flatten(finals))
         claims.append(Claim(text, "5.3, 5.4", ok, f"final leader-follower distances {finals} m vs {target:.4f} m",
                             "" if ok else a.get(text, "")))
-    # computation: PD far cheaper than NMPC
-    text = "PD costs far less computation than NMPC"
+    # computation: PD far cheaper than NMPC (the thesis's NMPC: IPOPT)
+    text = "PD costs far less computation than NMPC (IPOPT, the thesis's solver)"
     tm = extra["nmpc_timing"]
-    if tm is None:
-        claims.append(Claim(text, "4.6.1", None, "nmpc_timing missing", a.get(text, "")))
+    if tm is None or "ipopt_median_ms" not in tm:
+        claims.append(Claim(text, "4.6.1", None, "nmpc_timing (with the IPOPT benchmark) missing", a.get(text, "")))
     else:
-        ratio = tm["nmpc_median_ms"] / tm["pd_step_median_ms"]
-        # wall times differ between runs: the evidence states the order of magnitude only, so that the
-        # report stays byte-identical across reruns (the measured values are in results/nmpc_timing.json)
+        ratio = tm["ipopt_median_ms"] / tm["pd_step_median_ms"]
+        # wall times differ between runs: the evidence names the threshold only, so that the report stays
+        # byte-identical across reruns; the measured values are in results/nmpc_timing.json
         claims.append(Claim(text, "4.6.1", ratio > 10,
-                            f"NMPC median solve / PD step = 10^{math.log10(ratio):.0f} "
-                            f"(measured: results/nmpc_timing.json)", a.get(text, "")))
+                            "IPOPT median solve > 10 x one PD step" if ratio > 10 else
+                            "IPOPT median solve <= 10 x one PD step",
+                            a.get(text, "")))
     # EKF accuracy
     text = "The EKF estimates are accurate (position RMS below the GPS noise)"
     ee = extra["ekf_estimation"]
