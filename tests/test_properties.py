@@ -98,3 +98,29 @@ def test_lyapunov_controller_makes_vdot_negative(e, vl, psidot):
     assert np.allclose(edot, -K * e, atol=1e-9)
     if np.linalg.norm(e) > 1e-6:  # (below that e^T K e underflows)
         assert e @ edot < 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(pl=st.lists(st.floats(-5, 5), min_size=2, max_size=2), pf=st.lists(st.floats(-5, 5), min_size=2, max_size=2),
+       vl=st.lists(st.floats(-2, 2), min_size=2, max_size=2), vf=st.lists(st.floats(-2, 2), min_size=2, max_size=2),
+       yaw=st.lists(st.floats(-1.5, 1.5), min_size=2, max_size=2), rates=st.lists(st.floats(-1, 1), min_size=2, max_size=2),
+       lam=st.lists(st.floats(-3, 3), min_size=2, max_size=2))
+def test_formation_error_model_matches_finite_difference(pl, pf, vl, vf, yaw, rates, lam):
+    """(5.22)-(5.24): de/dt = A(e) + B(e) v_i equals a central difference of e from (5.6)-(5.7), (5.14)-(5.16)."""
+    from quadlib.formation import error_model, formation_error, leader_motion
+
+    def state(p, v, psi, r, t):
+        x = np.zeros(12)
+        x[State.X], x[State.Y] = p[0] + v[0] * t, p[1] + v[1] * t
+        x[State.XDOT], x[State.YDOT] = v
+        x[State.PSI], x[State.R] = psi + r * t, r
+        return x
+
+    lam_d, h = np.array(lam), 1e-6
+    e_of = lambda t: formation_error(state(pl, vl, yaw[0], rates[0], t), state(pf, vf, yaw[1], rates[1], t), lam_d, 0.0)
+    fd = (e_of(h) - e_of(-h)) / (2 * h)
+    xl, xf = state(pl, vl, yaw[0], rates[0], 0.0), state(pf, vf, yaw[1], rates[1], 0.0)
+    vlx, vly, psidot_l = leader_motion(xl)
+    vfx, vfy, psidot_f = leader_motion(xf)
+    A, B = error_model(e_of(0.0), lam_d, np.array([vlx, vly]), psidot_l, 0.0)
+    assert np.allclose(A + B @ np.array([vfx, vfy, psidot_f]), fd, atol=1e-5)
