@@ -44,7 +44,7 @@ import numpy as np
 
 from quadlib._validate import finite_array, non_negative, positive, positive_int
 from quadlib.formation import FormationGeometry, V, pd_follower_reference
-from quadlib.ga import COST_TERMS, DIVERGED_COST, GAConfig, run_ga, validate_ga_settings
+from quadlib.ga import COST_TERMS, DIVERGED_COST, GAConfig, ise_isc_terms, run_ga, validate_ga_settings
 from quadlib.model import SingularityError, State, euler_rates, plant_step, plant_substeps
 from quadlib.params import InputLimits, QuadParams
 from quadlib.pd import CascadePD, PDGains
@@ -345,18 +345,8 @@ def follower_cost_terms(gains, leader_states, case: FollowerTuningCase, config: 
         if g.shape[0] == 1:
             return np.full((1, len(COST_TERMS)), DIVERGED_COST)
         return np.vstack([follower_cost_terms(row, leader_states, case, config, params, limits) for row in g])
-    dt, w1, w2 = config.dt, config.w1, config.w2
-    u = s["u"]
-    corrective_thrust = u[..., 0] - params.hover_thrust
-    terms = np.stack([
-        w1 * np.sum(s["e_vx"] ** 2, axis=0) * dt,                                        # (5.43)
-        w1 * np.sum(s["e_vy"] ** 2, axis=0) * dt,                                        # (5.44)
-        np.sum(w1 * s["e_z"] ** 2 + w2 * corrective_thrust ** 2, axis=0) * dt,          # (5.45)
-        np.sum(w1 * s["e_phi"] ** 2 + w2 * u[..., 1] ** 2, axis=0) * dt,                 # (5.46)
-        np.sum(w1 * s["e_theta"] ** 2 + w2 * u[..., 2] ** 2, axis=0) * dt,               # (5.47)
-        np.sum(w1 * s["e_psidot"] ** 2 + w2 * u[..., 3] ** 2, axis=0) * dt,              # (5.48)
-    ], axis=-1)
-    return np.where(np.isfinite(terms), terms, DIVERGED_COST)
+    return ise_isc_terms((s["e_vx"], s["e_vy"], s["e_z"], s["e_phi"], s["e_theta"], s["e_psidot"]), s["u"],
+                         config.dt, config.w1, config.w2, params.hover_thrust)              # (5.43)-(5.48)
 
 
 @dataclass

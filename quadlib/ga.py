@@ -105,16 +105,28 @@ def _simulate_costs(g, reference, x0_batch, config, params, limits) -> np.ndarra
     pd = CascadePD(g, reference, config.dt, params, limits)
     with np.errstate(over="raise", invalid="raise"):
         res = run_closed_loop(pd, reference, x0_batch, config.t_final, config.dt, params, record_signals=True)
-    s, dt, w1, w2 = res.signals, config.dt, config.w1, config.w2
-    u = s["u"]  # (K, B, 4)
-    corrective_thrust = u[..., 0] - params.hover_thrust
+    s = res.signals
+    return ise_isc_terms((s["e_xb"], s["e_yb"], s["e_z"], s["e_phi"], s["e_theta"], s["e_psi"]), s["u"],
+                         config.dt, config.w1, config.w2, params.hover_thrust)
+
+
+def ise_isc_terms(errors, u, dt: float, w1: float, w2: float, hover_thrust: float) -> np.ndarray:
+    """The six weighted ISE/ISC integrals of (4.15)-(4.20) (leader) or (5.43)-(5.48) (followers).
+
+    ``errors``: the six error signals (K, B) in the order x, y, z, phi, theta, yaw (for the followers the
+    x/y entries are the velocity errors and the yaw entry the yaw-rate error); ``u``: inputs (K, B, 4) [N, N m];
+    ``dt`` [s].  The x and y terms are pure ISE; the others add the ISC of their input (the thrust counted
+    from the hover thrust, see the module docstring).  Returns (B, 6); non-finite terms -> DIVERGED_COST.
+    """
+    e_x, e_y, e_z, e_phi, e_theta, e_yaw = errors
+    corrective_thrust = u[..., 0] - hover_thrust
     terms = np.stack([
-        w1 * np.sum(s["e_xb"] ** 2, axis=0) * dt,                                         # (4.15)
-        w1 * np.sum(s["e_yb"] ** 2, axis=0) * dt,                                         # (4.16)
-        np.sum(w1 * s["e_z"] ** 2 + w2 * corrective_thrust ** 2, axis=0) * dt,           # (4.17)
-        np.sum(w1 * s["e_phi"] ** 2 + w2 * u[..., 1] ** 2, axis=0) * dt,                  # (4.18)
-        np.sum(w1 * s["e_theta"] ** 2 + w2 * u[..., 2] ** 2, axis=0) * dt,                # (4.19)
-        np.sum(w1 * s["e_psi"] ** 2 + w2 * u[..., 3] ** 2, axis=0) * dt,                  # (4.20)
+        w1 * np.sum(e_x ** 2, axis=0) * dt,                                             # (4.15) / (5.43)
+        w1 * np.sum(e_y ** 2, axis=0) * dt,                                             # (4.16) / (5.44)
+        np.sum(w1 * e_z ** 2 + w2 * corrective_thrust ** 2, axis=0) * dt,              # (4.17) / (5.45)
+        np.sum(w1 * e_phi ** 2 + w2 * u[..., 1] ** 2, axis=0) * dt,                     # (4.18) / (5.46)
+        np.sum(w1 * e_theta ** 2 + w2 * u[..., 2] ** 2, axis=0) * dt,                   # (4.19) / (5.47)
+        np.sum(w1 * e_yaw ** 2 + w2 * u[..., 3] ** 2, axis=0) * dt,                     # (4.20) / (5.48)
     ], axis=-1)
     return np.where(np.isfinite(terms), terms, DIVERGED_COST)
 
