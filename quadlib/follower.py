@@ -44,7 +44,8 @@ import numpy as np
 
 from quadlib._validate import finite_array, non_negative, positive, positive_int
 from quadlib.formation import FormationGeometry, V, pd_follower_reference
-from quadlib.ga import COST_TERMS, DIVERGED_COST, GAConfig, ise_isc_terms, run_ga, validate_ga_settings
+from quadlib.ga import (COST_TERMS, DIVERGED_COST, GAConfig, GAResult, ise_isc_terms, run_ga,
+                        validate_ga_settings)
 from quadlib.model import SingularityError, State, euler_rates, plant_step, plant_substeps
 from quadlib.params import InputLimits, QuadParams
 from quadlib.pd import CascadePD, PDGains
@@ -349,22 +350,9 @@ def follower_cost_terms(gains, leader_states, case: FollowerTuningCase, config: 
                          config.dt, config.w1, config.w2, params.hover_thrust)              # (5.43)-(5.48)
 
 
-@dataclass
-class FollowerGAResult:
-    """Outcome of :func:`tune_follower_pd`: best gains, J_G^i and its terms, the history of the best cost."""
-
-    gains: FollowerPDGains
-    cost: float
-    cost_terms: dict[str, float]
-    best_per_generation: list[float]
-    initial_population_best: float
-    n_simulations: int
-    config: FollowerGAConfig = field(repr=False)
-
-
 def tune_follower_pd(config: FollowerGAConfig = FollowerGAConfig(), case: FollowerTuningCase = FollowerTuningCase(),
                      params: QuadParams = QuadParams(), limits: InputLimits = InputLimits(),
-                     progress: bool = True) -> FollowerGAResult:
+                     progress: bool = True) -> GAResult:
     """GA of section 5.2.2.4 for one follower (deterministic for a given ``config.seed``).
 
     The leader is simulated once; each generation's population of followers is then simulated in one batch
@@ -376,7 +364,7 @@ def tune_follower_pd(config: FollowerGAConfig = FollowerGAConfig(), case: Follow
                     desc="follower GA generations")
     best = FollowerPDGains.from_array(search.x)
     terms = follower_cost_terms(best.as_array(), leader, case, config, params, limits)[0]
-    return FollowerGAResult(gains=best, cost=float(terms.sum()), cost_terms=dict(zip(COST_TERMS, map(float, terms))),
-                            best_per_generation=search.best_per_generation,
-                            initial_population_best=search.initial_population_best,
-                            n_simulations=search.n_evaluations, config=config)
+    return GAResult(gains=best, cost=float(terms.sum()), cost_terms=dict(zip(COST_TERMS, map(float, terms))),
+                    best_per_generation=search.best_per_generation,
+                    initial_population_best=search.initial_population_best,
+                    n_simulations=search.n_evaluations, config=config)

@@ -14,6 +14,7 @@ otherwise dominate J_G); the integrals are Riemann sums over the control samples
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from pymoo.algorithms.soo.nonconvex.ga import GA
@@ -197,15 +198,20 @@ def run_ga(batch_cost, lower, upper, generations: int, population: int, seed: in
 
 @dataclass
 class GAResult:
-    """Outcome of :func:`tune_pd`: best gains, J_G and its terms, the history of the best cost."""
+    """Outcome of a PD tuning (:func:`tune_pd`, ``quadlib.follower.tune_follower_pd``): best gains, J_G and
+    its terms (:data:`COST_TERMS`), the best cost per generation, the initial population's best.
 
-    gains: PDGains
+    ``gains`` is a :class:`~quadlib.pd.PDGains` (leader) or ``FollowerPDGains``; ``config`` the matching
+    GA settings.
+    """
+
+    gains: Any
     cost: float
     cost_terms: dict[str, float]
     best_per_generation: list[float]
     initial_population_best: float
     n_simulations: int
-    config: GAConfig = field(repr=False)
+    config: Any = field(repr=False)
 
 
 def tune_pd(reference, x0, config: GAConfig = GAConfig(), params: QuadParams = QuadParams(),
