@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.command == "reproduce":
-        from quadlib.pipeline import NotebookExecutionError, reproduce
+        from quadlib.reproduction.pipeline import NotebookExecutionError, reproduce
 
         try:
             index = reproduce(quick=args.quick, only=args.only, output_root=args.output_root,
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reports: {index}")
         return 0
     if args.command == "bench":
-        from quadlib.bench import main as bench_main
+        from quadlib.reproduction.bench import main as bench_main
 
         return bench_main(quick=args.quick, output=args.output)
     return 2

@@ -5,7 +5,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from quadlib.params import QuadParams  # noqa: E402
+from quadlib.vehicle.params import QuadParams  # noqa: E402
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Tests of the benchmark module (quadlib.bench): JSON output, atomic writes, section contents.
+"""Tests of the benchmark module (quadlib.reproduction.bench): JSON output, atomic writes, section contents.
 
 No timing thresholds here (timed tests are flaky); the benchmark REPORTS speeds, the tests check that it
 ran, measured what it claims and wrote valid JSON.
@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from quadlib import bench
-from quadlib.nmpc import BACKENDS, NMPCSettings
+from quadlib.control.nmpc import BACKENDS, NMPCSettings
+from quadlib.reproduction import bench
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 import re
 
-from quadlib.choices import choices_markdown
-from quadlib.paths import REPO_ROOT
+from quadlib.core.paths import REPO_ROOT
+from quadlib.reproduction.choices import choices_markdown
 
 
 def test_readme_choices_table_matches_the_code():
@@ -9,7 +9,7 @@ def test_readme_choices_table_matches_the_code():
     block = re.search(r"<!-- choices:start -->\n(.*?)\n<!-- choices:end -->", text, re.S)
     assert block, "README has no choices block"
     assert block.group(1).strip() == choices_markdown().strip(), (
-        "README's choices table is out of date; paste quadlib.choices.choices_markdown() into it")
+        "README's choices table is out of date; paste quadlib.reproduction.choices.choices_markdown() into it")
 
 
 def test_readme_states_the_two_commands_first():

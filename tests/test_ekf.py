@@ -1,20 +1,38 @@
-"""Tests of quadlib.ekf (EKF of thesis section 4.4) and quadlib.noise (the injected noise)."""
+"""Tests of quadlib.estimation.ekf (EKF of thesis section 4.4) and quadlib.estimation.noise (the injected noise)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from quadlib.ekf import (EKF, THESIS_P0_DIAG, THESIS_Q_XI_DIAG, THESIS_R_V_DIAG, CovarianceError, EKFSettings,
-                         discrete_transition_jacobian, exact_continuous_jacobian, jacobian_comparison,
-                         thesis_jacobian_4_77)
-from quadlib.metrics import fraction_within_3sigma
-from quadlib.model import (MEASURED_STATES, N_STATES, Input, State, casadi_dynamics, discrete_dynamics, h_mes,
-                           hover_input, measurement_matrix)
-from quadlib.noise import NoiseModel, Z_PSI
-from quadlib.params import QuadParams
-from quadlib.pd import CascadePD, PDGains
-from quadlib.reference import chapter4_reference
-from quadlib.sim import run_closed_loop
+from quadlib.control.pd import CascadePD, PDGains
+from quadlib.estimation.ekf import (
+    EKF,
+    THESIS_P0_DIAG,
+    THESIS_Q_XI_DIAG,
+    THESIS_R_V_DIAG,
+    CovarianceError,
+    EKFSettings,
+    discrete_transition_jacobian,
+    exact_continuous_jacobian,
+    jacobian_comparison,
+    thesis_jacobian_4_77,
+)
+from quadlib.estimation.noise import Z_PSI, NoiseModel
+from quadlib.reproduction.metrics import fraction_within_3sigma
+from quadlib.simulation.closed_loop import run_closed_loop
+from quadlib.vehicle.model import (
+    MEASURED_STATES,
+    N_STATES,
+    Input,
+    State,
+    casadi_dynamics,
+    discrete_dynamics,
+    h_mes,
+    hover_input,
+    measurement_matrix,
+)
+from quadlib.vehicle.params import QuadParams
+from quadlib.vehicle.reference import chapter4_reference
 
 PARAMS = QuadParams()
 DT = 0.01  # PD control period [s]

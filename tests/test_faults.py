@@ -1,4 +1,5 @@
-"""Fault injection (quadlib.faults) in the single-agent loop (quadlib.sim) and the formation engine (quadlib.multi).
+"""Fault injection (quadlib.simulation.faults) in the single-agent loop (quadlib.simulation.closed_loop) and the
+formation engine (quadlib.simulation.formation).
 
 Every fault scenario is checked with numbers: the exact event counts, and that the closed loop behaves as it
 should (the EKF covariance grows during an outage and recovers; a gated spike leaves the flight unchanged; a
@@ -13,19 +14,28 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from quadlib.ekf import EKF, EKFSettings
-from quadlib.faults import (FAULT_COUNTERS, FaultSchedule, MeasurementDropout, PredictionLoss, SensorSpike,
-                            StuckActuator, ThrustLoss, fault_intervals, sample_index)
-from quadlib.formation import follower_reference_horizon, naive_leader_prediction
-from quadlib.model import Input, State, h_mes
-from quadlib.multi import FormationResult, FormationScenario, run_formation
-from quadlib.nmpc import NMPCSettings
-from quadlib.noise import NoiseModel
-from quadlib.pd import CascadePD, PDGains
-from quadlib.plotting import mark_faults, plot_tracking
-from quadlib.reference import chapter4_reference
-from quadlib.scenarios import chapter4_x0
-from quadlib.sim import Result, run_closed_loop
+from quadlib.control.nmpc import NMPCSettings
+from quadlib.control.pd import CascadePD, PDGains
+from quadlib.estimation.ekf import EKF, EKFSettings
+from quadlib.estimation.noise import NoiseModel
+from quadlib.formation.references import follower_reference_horizon, naive_leader_prediction
+from quadlib.reproduction.plotting import mark_faults, plot_tracking
+from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.simulation.faults import (
+    FAULT_COUNTERS,
+    FaultSchedule,
+    MeasurementDropout,
+    PredictionLoss,
+    SensorSpike,
+    StuckActuator,
+    ThrustLoss,
+    fault_intervals,
+    sample_index,
+)
+from quadlib.simulation.formation import FormationResult, FormationScenario, run_formation
+from quadlib.simulation.scenarios import chapter4_x0
+from quadlib.vehicle.model import Input, State, h_mes
+from quadlib.vehicle.reference import chapter4_reference
 
 DT = 0.01            # PD control period [s]
 T_FINAL = 5.0        # single-agent runs [s]

@@ -1,22 +1,39 @@
-"""Chapter 5: formation kinematics and controller (quadlib.formation), follower PD and its GA
-(quadlib.follower), the multi-agent engine (quadlib.multi)."""
+"""Chapter 5: formation kinematics and controller (quadlib.formation.geometry), follower PD and its GA
+(quadlib.formation.follower_pd), the multi-agent engine (quadlib.simulation.formation)."""
 import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from quadlib.follower import (FOLLOWER_GAIN_NAMES, FollowerGAConfig, FollowerPD, FollowerPDGains,
-                              FollowerTuningCase, follower_cost_terms, leader_trajectory, tune_follower_pd)
-from quadlib.formation import (FormationGeometry, V, body_to_earth, body_velocity_reference_to_earth,
-                               desired_position, earth_to_body, error_model, error_model_B_inverse,
-                               follower_reference_horizon, formation_error, formation_velocity, leader_motion,
-                               lyapunov, naive_leader_prediction, pd_follower_reference)
-from quadlib.model import N_STATES, State
-from quadlib.multi import NOT_NMPC, AgentSpec, FormationResult, FormationScenario, run_formation
-from quadlib.noise import NoiseModel
-from quadlib.params import QuadParams
-from quadlib.paths import THESIS_REPORTED
+from quadlib.core.paths import THESIS_REPORTED
+from quadlib.estimation.noise import NoiseModel
+from quadlib.formation.follower_pd import FOLLOWER_GAIN_NAMES, FollowerPD, FollowerPDGains
+from quadlib.formation.geometry import (
+    FormationGeometry,
+    V,
+    body_to_earth,
+    body_velocity_reference_to_earth,
+    desired_position,
+    earth_to_body,
+    error_model,
+    error_model_B_inverse,
+    formation_error,
+    formation_velocity,
+    leader_motion,
+    lyapunov,
+)
+from quadlib.formation.references import follower_reference_horizon, naive_leader_prediction, pd_follower_reference
+from quadlib.simulation.formation import NOT_NMPC, AgentSpec, FormationResult, FormationScenario, run_formation
+from quadlib.tuning.follower import (
+    FollowerGAConfig,
+    FollowerTuningCase,
+    follower_cost_terms,
+    leader_trajectory,
+    tune_follower_pd,
+)
+from quadlib.vehicle.model import N_STATES, State
+from quadlib.vehicle.params import QuadParams
 
 SQRT8 = 2.0 * np.sqrt(2.0)
 
@@ -291,7 +308,7 @@ def test_four_followers_run():
 
 
 def _mixed_scenario(**kw):
-    from quadlib.nmpc import NMPCSettings
+    from quadlib.control.nmpc import NMPCSettings
     base = FormationScenario.thesis("nmpc", t_final=0.5, estimator=True, noise=NoiseModel(), seed=7,
                                     nmpc=NMPCSettings(horizon=10))
     followers = (base.followers[0], replace(base.followers[1], controller="pd"))
@@ -338,7 +355,7 @@ def test_prediction_based_nmpc_not_worse_than_naive():
     """Section 5.2.3.6: NMPC followers whose reference horizon comes from the leader's predicted states vs the
     leader's current state held constant.  The followers start on their formation slots, so the formation
     error measures only how well each scheme keeps the shape behind the moving leader."""
-    from quadlib.nmpc import NMPCSettings
+    from quadlib.control.nmpc import NMPCSettings
     rms = {}
     for mode in ("prediction", "naive"):
         sc = FormationScenario.thesis("nmpc", t_final=5.0, follower_reference=mode, nmpc=NMPCSettings(horizon=20))
@@ -352,8 +369,8 @@ def test_prediction_based_nmpc_not_worse_than_naive():
 
 def test_reference_horizon_closed_form_equals_iterating_5_62():
     """The vectorised roll-out equals iterating (5.62) with v := v^ref step by step."""
-    from quadlib.formation import (error_model, follower_reference_horizon, formation_error, formation_velocity,
-                                   leader_motion)
+    from quadlib.formation.geometry import error_model, formation_error, formation_velocity, leader_motion
+    from quadlib.formation.references import follower_reference_horizon
     rng = np.random.default_rng(7)
     n1, dt, K, lam = 21, 0.05, np.array([1.0, 0.8, 1.2]), np.array([-2.0, 2.0])
     pred = np.zeros((n1, 12))

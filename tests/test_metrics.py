@@ -1,4 +1,4 @@
-"""Tests of quadlib.metrics on signals with known answers, and against python-control."""
+"""Tests of quadlib.reproduction.metrics on signals with known answers, and against python-control."""
 from __future__ import annotations
 
 import json
@@ -11,13 +11,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from quadlib.metrics import (error_pct, estimation_rms, fraction_within_3sigma, overshoot_pct, settling_time,
-                             tracking_table)
-from quadlib.model import N_STATES, STATE_NAMES, State
-from quadlib.paths import THESIS_REPORTED
-from quadlib.pd import CascadePD, PDGains
-from quadlib.reference import chapter4_reference
-from quadlib.sim import run_closed_loop
+from quadlib.control.pd import CascadePD, PDGains
+from quadlib.core.paths import THESIS_REPORTED
+from quadlib.reproduction.metrics import (
+    error_pct,
+    estimation_rms,
+    fraction_within_3sigma,
+    overshoot_pct,
+    settling_time,
+    tracking_table,
+)
+from quadlib.simulation.closed_loop import run_closed_loop
+from quadlib.vehicle.model import N_STATES, STATE_NAMES, State
+from quadlib.vehicle.reference import chapter4_reference
 
 
 def second_order_step(t, zeta: float, wn: float):

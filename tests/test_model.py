@@ -3,12 +3,28 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from quadlib.model import (
-    N_INPUTS, N_STATES, SingularityError, State, discrete_dynamics, dynamics, euler_rate_matrix,
-    euler_rate_matrix_inverse, euler_rates, h_mes, hover_input, hover_state, inputs_from_rotor_speeds,
-    linearize, measurement_matrix, plant_step, rk4_step, rotation_matrix, rotor_speeds_squared,
+from quadlib.vehicle.model import (
+    N_INPUTS,
+    N_STATES,
+    SingularityError,
+    State,
+    discrete_dynamics,
+    dynamics,
+    euler_rate_matrix,
+    euler_rate_matrix_inverse,
+    euler_rates,
+    h_mes,
+    hover_input,
+    hover_state,
+    inputs_from_rotor_speeds,
+    linearize,
+    measurement_matrix,
+    plant_step,
+    rk4_step,
+    rotation_matrix,
+    rotor_speeds_squared,
 )
-from quadlib.params import InputLimits, QuadParams
+from quadlib.vehicle.params import InputLimits, QuadParams
 
 
 def random_state(rng, scale=0.5):
@@ -70,7 +86,7 @@ def test_mixer_round_trip(params, rng):
         u = rng.uniform([0, -0.1, -0.1, -0.01], [2.1, 0.1, 0.1, 0.01])
         assert np.allclose(inputs_from_rotor_speeds(rotor_speeds_squared(u, params), params), u, atol=1e-12)
     # and (3.22) is the matrix inverse of (3.21)
-    from quadlib.model import inverse_mixer_matrix, mixer_matrix
+    from quadlib.vehicle.model import inverse_mixer_matrix, mixer_matrix
     assert np.allclose(inverse_mixer_matrix(params) @ mixer_matrix(params), np.eye(4), atol=1e-9)
 
 

@@ -8,13 +8,22 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from quadlib.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input, plant_step
-from quadlib.nmpc import (BACKENDS, NMPC, NMPCController, NMPCSettings, Q_TABLE_4_4, RiccatiKernel,
-                          available_backends, compile_function, shift_stages)
-from quadlib.params import InputLimits, QuadParams
-from quadlib.pd import CascadePD, PDGains
-from quadlib.reference import chapter4_reference
-from quadlib.sim import run_closed_loop
+from quadlib.control.nmpc import (
+    BACKENDS,
+    NMPC,
+    Q_TABLE_4_4,
+    NMPCController,
+    NMPCSettings,
+    RiccatiKernel,
+    available_backends,
+    compile_function,
+    shift_stages,
+)
+from quadlib.control.pd import CascadePD, PDGains
+from quadlib.simulation.closed_loop import run_closed_loop
+from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input, plant_step
+from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.reference import chapter4_reference
 
 DT = 0.05
 N_SHORT = 20
@@ -406,7 +415,7 @@ def test_bad_reference_shape_raises(nmpc_short, reference):
 def test_benchmark_single_returns_plain_json():
     import json
 
-    from quadlib.bench import benchmark_single
+    from quadlib.reproduction.bench import benchmark_single
 
     out = benchmark_single(backends=("fatrop", "rti"), steps=4, horizon=10)
     assert list(out["backends"]) == ["ipopt", "fatrop", "rti"]          # IPOPT always run as reference

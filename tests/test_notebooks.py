@@ -3,8 +3,8 @@ import json
 
 import pytest
 
-from quadlib.pipeline import available_notebooks, check_parameters, execute_notebook, reproduce, to_html
-from quadlib.paths import NOTEBOOKS_DIR
+from quadlib.core.paths import NOTEBOOKS_DIR
+from quadlib.reproduction.pipeline import available_notebooks, check_parameters, execute_notebook, reproduce
 
 NOTEBOOKS = available_notebooks()
 
@@ -59,7 +59,7 @@ def test_unknown_notebook_parameter_is_an_error():
 
 
 def test_failing_cell_names_notebook_and_cell(tmp_path):
-    from quadlib.pipeline import NotebookExecutionError
+    from quadlib.reproduction.pipeline import NotebookExecutionError
     with pytest.raises(NotebookExecutionError, match=r"notebook 01_quadrotor_model: cell \d+"):
         # a negative T_FINAL is rejected by the notebook's setup cell
         execute_notebook("01_quadrotor_model", {"QUICK": True, "T_FINAL": -1.0, "OUTPUT_ROOT": str(tmp_path)},
@@ -68,7 +68,7 @@ def test_failing_cell_names_notebook_and_cell(tmp_path):
 
 @pytest.mark.notebook
 def test_every_reported_key_has_a_counterpart(quick_run):
-    from quadlib.report import missing_counterparts
+    from quadlib.reproduction.report import missing_counterparts
     root, _ = quick_run
     assert missing_counterparts(root / "results") == []
 
@@ -76,7 +76,7 @@ def test_every_reported_key_has_a_counterpart(quick_run):
 @pytest.mark.notebook
 def test_quick_reruns_are_byte_identical(quick_run, tmp_path):
     """Two quick-mode runs give byte-identical tables and figures (seeded RNGs, stripped PNG metadata)."""
-    from quadlib.results import TIMING_RESULTS
+    from quadlib.reproduction.results import TIMING_RESULTS
     first, _ = quick_run
     reproduce(quick=True, output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False)
     compared = 0
@@ -93,7 +93,7 @@ def test_quick_reruns_are_byte_identical(quick_run, tmp_path):
 
 def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypatch):
     """A failing notebook must not touch the existing figures/ and results/."""
-    import quadlib.pipeline as pipeline
+    import quadlib.reproduction.pipeline as pipeline
     (tmp_path / "results").mkdir()
     (tmp_path / "figures").mkdir()
     previous = tmp_path / "results" / "table_4_2_model.json"

@@ -1,13 +1,12 @@
 import numpy as np
 import pytest
 
-from quadlib.choices import PD_DT
-from quadlib.ga import GAConfig, cost_terms, total_cost, tune_pd
-from quadlib.model import State
-from quadlib.params import InputLimits
-from quadlib.pd import CascadePD, PDGains
-from quadlib.reference import chapter4_reference
-from quadlib.scenarios import chapter4_x0, run_chapter4_pd
+from quadlib.control.pd import PD_DT, CascadePD, PDGains
+from quadlib.simulation.scenarios import chapter4_x0, run_chapter4_pd
+from quadlib.tuning.ga import GAConfig, cost_terms, total_cost, tune_pd
+from quadlib.vehicle.model import State
+from quadlib.vehicle.params import InputLimits
+from quadlib.vehicle.reference import chapter4_reference
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +49,8 @@ def test_pd_tracks_the_helix(pd_run):
 
 def test_pd_roll_sign_moves_towards_y_reference():
     """A y error must produce a roll that accelerates towards the reference (model convention (3.10))."""
-    from quadlib.model import dynamics
-    from quadlib.params import QuadParams
+    from quadlib.vehicle.model import dynamics
+    from quadlib.vehicle.params import QuadParams
     ref = chapter4_reference()
     pd = CascadePD(PDGains.thesis_table_4_3(), ref, PD_DT)
     x = np.zeros(12)

@@ -3,8 +3,15 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from quadlib.model import State, dynamics, hover_input, hover_state, inputs_from_rotor_speeds, rotor_speeds_squared
-from quadlib.params import InputLimits, QuadParams
+from quadlib.vehicle.model import (
+    State,
+    dynamics,
+    hover_input,
+    hover_state,
+    inputs_from_rotor_speeds,
+    rotor_speeds_squared,
+)
+from quadlib.vehicle.params import InputLimits, QuadParams
 
 angle = st.floats(-np.pi, np.pi, allow_nan=False)
 small = st.floats(-1.0, 1.0, allow_nan=False)
@@ -52,8 +59,8 @@ def test_mixer_round_trips(t, m):
 @settings(max_examples=100, deadline=None)
 @given(state=st.lists(st.floats(-5, 5), min_size=12, max_size=12), t=st.floats(0, 60))
 def test_pd_output_always_within_saturations(state, t):
-    from quadlib.pd import CascadePD, PDGains
-    from quadlib.reference import chapter4_reference
+    from quadlib.control.pd import CascadePD, PDGains
+    from quadlib.vehicle.reference import chapter4_reference
     x = np.array(state)
     x[State.PHI] = np.clip(x[State.PHI], -1.2, 1.2)
     x[State.THETA] = np.clip(x[State.THETA], -1.2, 1.2)
@@ -66,9 +73,9 @@ def test_pd_output_always_within_saturations(state, t):
 @given(seed=st.integers(0, 2**31 - 1), steps=st.integers(5, 40))
 def test_ekf_covariance_stays_symmetric_positive_definite(seed, steps):
     """Random admissible inputs and noisy measurements: P stays symmetric positive definite (Joseph form)."""
-    from quadlib.ekf import EKF, EKFSettings
-    from quadlib.noise import NoiseModel
-    from quadlib.model import plant_step
+    from quadlib.estimation.ekf import EKF, EKFSettings
+    from quadlib.estimation.noise import NoiseModel
+    from quadlib.vehicle.model import plant_step
     rng = np.random.default_rng(seed)
     lim, noise = InputLimits(), NoiseModel()
     x = hover_state()
@@ -88,7 +95,7 @@ def test_ekf_covariance_stays_symmetric_positive_definite(seed, steps):
        psidot=st.floats(-0.5, 0.5))
 def test_lyapunov_controller_makes_vdot_negative(e, vl, psidot):
     """With v = v_ref of (5.25), de/dt = A + B v_ref = -K e, so dV/dt = -e^T K e < 0 (5.29)."""
-    from quadlib.formation import error_model, formation_velocity
+    from quadlib.formation.geometry import error_model, formation_velocity
     e = np.array(e)
     offset = np.array([-2.0, -2.0])
     K = np.array([1.0, 1.0, 1.0])
@@ -107,7 +114,7 @@ def test_lyapunov_controller_makes_vdot_negative(e, vl, psidot):
        lam=st.lists(st.floats(-3, 3), min_size=2, max_size=2))
 def test_formation_error_model_matches_finite_difference(pl, pf, vl, vf, yaw, rates, lam):
     """(5.22)-(5.24): de/dt = A(e) + B(e) v_i equals a central difference of e from (5.6)-(5.7), (5.14)-(5.16)."""
-    from quadlib.formation import error_model, formation_error, leader_motion
+    from quadlib.formation.geometry import error_model, formation_error, leader_motion
 
     def state(p, v, psi, r, t):
         x = np.zeros(12)

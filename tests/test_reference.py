@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from quadlib.model import State, dynamics
-from quadlib.reference import ConstantYaw, Helix, YawSquareWave, chapter4_reference, chapter5_leader_reference
+from quadlib.vehicle.model import State, dynamics
+from quadlib.vehicle.reference import ConstantYaw, Helix, YawSquareWave, chapter4_reference, chapter5_leader_reference
 
 
 def test_helix_positions_and_derivatives():

@@ -7,7 +7,7 @@ selection, simulated-binary crossover, polynomial mutation, elitist survival), s
 ``numpy.random.Generator``.  Each generation's whole population is simulated in ONE vectorised closed-loop
 pass (the PD controller and the plant broadcast over a batch of quadrotors).
 
-Choices the thesis leaves open (also in ``quadlib.choices``): w1 = 0.9, w2 = 0.1; the thrust ISC term
+Choices the thesis leaves open (also in ``quadlib.reproduction.choices``): w1 = 0.9, w2 = 0.1; the thrust ISC term
 penalises the corrective thrust u1 - m g (the hover thrust m g is a constant no gain can change, and would
 otherwise dominate J_G); the integrals are Riemann sums over the control samples.
 """
@@ -23,11 +23,11 @@ from pymoo.core.problem import Problem
 from pymoo.optimize import minimize
 from tqdm.auto import tqdm
 
-from quadlib._validate import finite_array, positive, positive_int
-from quadlib.model import SingularityError
-from quadlib.params import InputLimits, QuadParams
-from quadlib.pd import FREE_GAIN_NAMES, CascadePD, PDGains
-from quadlib.sim import run_closed_loop
+from quadlib.control.pd import FREE_GAIN_NAMES, CascadePD, PDGains
+from quadlib.core.validate import finite_array, positive, positive_int
+from quadlib.simulation.closed_loop import run_closed_loop
+from quadlib.vehicle.model import SingularityError
+from quadlib.vehicle.params import InputLimits, QuadParams
 
 #: Per-axis cost names of (4.15)-(4.20).
 COST_TERMS = ("J_x", "J_y", "J_z", "J_phi", "J_theta", "J_psi")
@@ -45,7 +45,7 @@ class GAConfig:
     w1, w2 : ISE and ISC weights of (4.15)-(4.20), w1 + w2 = 1 (not given in the thesis: our choice)
     t_final : simulated horizon t_f of the cost integrals [s]
     dt : PD control period [s]
-    lower, upper : search box of the 8 free gains, order of ``quadlib.pd.FREE_GAIN_NAMES``
+    lower, upper : search box of the 8 free gains, order of ``quadlib.control.pd.FREE_GAIN_NAMES``
     seed : seed of the GA's random generator
     """
 
@@ -198,10 +198,10 @@ def run_ga(batch_cost, lower, upper, generations: int, population: int, seed: in
 
 @dataclass
 class GAResult:
-    """Outcome of a PD tuning (:func:`tune_pd`, ``quadlib.follower.tune_follower_pd``): best gains, J_G and
+    """Outcome of a PD tuning (:func:`tune_pd`, ``quadlib.tuning.follower.tune_follower_pd``): best gains, J_G and
     its terms (:data:`COST_TERMS`), the best cost per generation, the initial population's best.
 
-    ``gains`` is a :class:`~quadlib.pd.PDGains` (leader) or ``FollowerPDGains``; ``config`` the matching
+    ``gains`` is a :class:`~quadlib.control.pd.PDGains` (leader) or ``FollowerPDGains``; ``config`` the matching
     GA settings.
     """
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from quadlib.paths import REPO_ROOT
-from quadlib.plotting import use_style
+from quadlib.core.paths import REPO_ROOT
+from quadlib.reproduction.plotting import use_style
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ Outer loop: x/y position errors, rotated into the heading frame (4.3), give the 
 (4.4)-(4.5), clipped to |.| <= ``tilt_ref_max``.  Inner loop: PD on roll and pitch (4.6)-(4.9).  Altitude:
 PD plus gravity and tilt compensation (4.10).  Yaw: PD (4.12).
 
-Two choices the thesis leaves open or prints inconsistently (also listed in ``quadlib.choices``):
+Two choices the thesis leaves open or prints inconsistently (also listed in ``quadlib.reproduction.choices``):
 
 * Sign of the roll reference.  With the model (3.10) a positive roll accelerates towards -y
   (y'' = -sin(phi) T/m at psi = 0), so (4.4) as printed would push the quadrotor away from its reference.
@@ -14,7 +14,7 @@ Two choices the thesis leaves open or prints inconsistently (also listed in ``qu
   angle reference minus the Euler-angle rate of the state from (3.19).
 
 The controller works on one state ``(12,)`` or on a batch ``(B, 12)`` with per-row gains ``(B, 8)``,
-which is how :mod:`quadlib.ga` simulates a whole population in one vectorised pass.
+which is how :mod:`quadlib.tuning.ga` simulates a whole population in one vectorised pass.
 """
 from __future__ import annotations
 
@@ -22,11 +22,13 @@ from dataclasses import astuple, dataclass, fields
 
 import numpy as np
 
-from quadlib._validate import finite_array, non_negative, positive
-from quadlib.model import State, euler_rates, wrap_to_pi
-from quadlib.params import InputLimits, QuadParams
-from quadlib.reference import Helix
+from quadlib.core.validate import finite_array, non_negative, positive
+from quadlib.vehicle.model import State, euler_rates, wrap_to_pi
+from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.reference import Helix
 
+#: Cascade-PD control period [s] (the thesis does not state it; a choice listed in quadlib.reproduction.choices).
+PD_DT = 0.01
 #: Names of the 8 free gains (the 12-gain vector of (4.14) under the symmetry x = y, phi = theta).
 FREE_GAIN_NAMES = ("kp_xy", "kd_xy", "kp_z", "kd_z", "kp_att", "kd_att", "kp_psi", "kd_psi")
 
@@ -89,7 +91,7 @@ class CascadePD:
     Parameters
     ----------
     gains : :class:`PDGains`, or an array ``(8,)`` / ``(B, 8)`` of free gains (batch mode)
-    reference : a reference with ``states(t)`` (e.g. :class:`quadlib.reference.Helix`)
+    reference : a reference with ``states(t)`` (e.g. :class:`quadlib.vehicle.reference.Helix`)
     dt : control period [s]
     params, limits : model parameters and saturations
 

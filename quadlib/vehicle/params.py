@@ -2,15 +2,15 @@
 
 One place for every number, with its unit beside it.  Values the thesis does not give (the rotor
 coefficients and the arm length used only by the mixer of eqs. (3.21)-(3.22)) are marked as our choice;
-see ``quadlib.choices`` for the full list of such choices.
+see ``quadlib.reproduction.choices`` for the full list of such choices.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 
-from quadlib._validate import finite_scalar, non_negative, positive
+from quadlib.core.validate import non_negative, positive
 
 
 @dataclass(frozen=True)

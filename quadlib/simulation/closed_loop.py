@@ -12,7 +12,7 @@ Per control period ``k`` (time ``t_k = k dt``):
 3. the plant moves to ``x_{k+1}`` (plus process noise when a noise model is given);
 4. the estimator predicts with ``u_k`` (``estimator.predict``).
 
-Faults (:mod:`quadlib.faults`, ``faults=``) act inside this loop: measurement faults on ``z_k`` before the
+Faults (:mod:`quadlib.simulation.faults`, ``faults=``) act inside this loop: measurement faults on ``z_k`` before the
 update, actuator faults between the command ``u_k`` and the plant (the estimator still predicts with the
 command: it does not know about the fault).
 """
@@ -26,10 +26,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from quadlib._validate import finite_array, positive, positive_int
-from quadlib.faults import FaultSchedule
-from quadlib.model import N_INPUTS, N_STATES, plant_step, plant_substeps
-from quadlib.params import QuadParams
+from quadlib.core.validate import finite_array, positive, positive_int
+from quadlib.simulation.faults import FaultSchedule
+from quadlib.vehicle.model import N_INPUTS, N_STATES, plant_step, plant_substeps
+from quadlib.vehicle.params import QuadParams
 
 
 class Controller(Protocol):
@@ -46,7 +46,7 @@ class Result:
     ``info["u_command"]``), ``x_ref`` (K+1, 12) reference, ``x_hat``/``P_diag`` (K+1, 12)
     estimate and its variances (EKF runs), ``z`` (K+1, 6) measurements, ``info`` per-step controller data
     (e.g. NMPC solve times), ``signals`` per-step controller internals (e.g. PD errors), ``counters``
-    event counts (controller, estimator and the ``fault_*`` counters of :mod:`quadlib.faults`), ``meta`` a
+    event counts (controller, estimator and the ``fault_*`` counters of :mod:`quadlib.simulation.faults`), ``meta`` a
     JSON-able description of the run, ``fault_flags`` per fault kind of the run's schedule a boolean (K+1,)
     array, True at the samples where that fault is active.
     """
@@ -123,7 +123,7 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     estimator : optional filter with ``x``, ``P``, ``predict(u)``, ``update(z)`` (needs ``noise``)
     noise : optional noise model with ``measure(x, rng) -> z`` and ``disturb(x, dt, rng) -> x``
     rng : the run's seeded generator (required when ``noise`` is given)
-    faults : optional :class:`quadlib.faults.FaultSchedule` (or iterable of faults, all with ``agent=None``);
+    faults : optional :class:`quadlib.simulation.faults.FaultSchedule` (or iterable of faults, all with ``agent=None``);
         measurement faults need ``estimator`` and ``noise``.  The flags go to ``Result.fault_flags``, the
         counts to ``Result.counters`` (all ``fault_*`` counters, zeros included, whenever ``faults`` is non-empty)
     """

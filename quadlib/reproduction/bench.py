@@ -12,7 +12,7 @@ which prints tables and writes ``results/bench.json``.
   (``FormationScenario.thesis(controller='nmpc', estimator=True)``) per backend: wall time, real-time
   factor (simulated seconds per wall-clock second) and NMPC solve times.
 * :func:`benchmark_ga` -- closed-loop simulations per second of the GA's population evaluation
-  (``quadlib.ga.total_cost`` on a (15, 8) gain array), batched versus one gain set at a time.
+  (``quadlib.tuning.ga.total_cost`` on a (15, 8) gain array), batched versus one gain set at a time.
 * :func:`benchmark_long_run` -- a 10-minute simulated PD formation flight with EKFs: no numerical blow-up,
   memory (resident set size before/after, peak).
 * :func:`benchmark_warm_start` -- iterations and solve times with and without the warm start (4.57)-(4.59).
@@ -37,11 +37,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from quadlib._validate import positive, positive_int
-from quadlib.model import N_STATES, State
-from quadlib.nmpc import BACKENDS, NMPC, NMPCController, NMPCSettings, jit_cache_dir
-from quadlib.reference import chapter4_reference
-from quadlib.sim import Result, run_closed_loop
+from quadlib.control.nmpc import BACKENDS, NMPC, NMPCController, NMPCSettings, jit_cache_dir
+from quadlib.core.validate import positive, positive_int
+from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.vehicle.model import N_STATES, State
+from quadlib.vehicle.reference import chapter4_reference
 
 #: Control period of the NMPC benchmarks [s] (Table 4.4).
 BENCH_DT = 0.05
@@ -126,7 +126,7 @@ def benchmark_single(backends=BACKENDS, steps: int = 200, horizon: int = 100) ->
 
     Parameters
     ----------
-    backends : names of :data:`quadlib.nmpc.BACKENDS`, or ``'backend:qp_solver'`` variants (e.g.
+    backends : names of :data:`quadlib.control.nmpc.BACKENDS`, or ``'backend:qp_solver'`` variants (e.g.
         ``'rti:piqp'``); IPOPT (the thesis's solver) is always run, first, as the reference for the position
         difference and the speed-up
     steps : number of 50 ms control periods (200 = 10 s, which covers the yaw switch entering the horizon)
@@ -192,7 +192,7 @@ def benchmark_formation(backends=BACKENDS, t_final: float = 10.0, horizon: int =
     ``nmpc_share`` (fraction of the loop spent in ``NMPC.solve``), ``failures`` and
     ``rms_position_diff_vs_ipopt_m`` (all agents).
     """
-    from quadlib.multi import FormationScenario, run_formation
+    from quadlib.simulation.formation import FormationScenario, run_formation
 
     t_final = positive("t_final", t_final)
     horizon = positive_int("horizon", horizon)
@@ -225,7 +225,7 @@ def benchmark_formation(backends=BACKENDS, t_final: float = 10.0, horizon: int =
 def benchmark_ga(population: int = 15, t_final: float = 10.0, seed: int = 0) -> dict:
     """Closed-loop simulations per second of the GA population evaluation, batched vs one at a time.
 
-    ``quadlib.ga.total_cost`` on ``(population, 8)`` gain arrays on the chapter-4 scenario over ``t_final``
+    ``quadlib.tuning.ga.total_cost`` on ``(population, 8)`` gain arrays on the chapter-4 scenario over ``t_final``
     seconds, once as one batch (how the GA evaluates a generation) and once gain set by gain set:
 
     * ``stable`` (the headline): gains within +-30 % of the thesis's Table 4.3 (seeded), i.e. a population
@@ -236,8 +236,8 @@ def benchmark_ga(population: int = 15, t_final: float = 10.0, seed: int = 0) -> 
     Each reports simulations per second, the batch speed-up, how many gain sets diverged (penalty cost) and
     the largest relative difference between the two evaluations.
     """
-    from quadlib.ga import GAConfig
-    from quadlib.pd import PDGains
+    from quadlib.control.pd import PDGains
+    from quadlib.tuning.ga import GAConfig
 
     population = positive_int("population", population)
     config = GAConfig(t_final=positive("t_final", t_final))
@@ -252,8 +252,8 @@ def benchmark_ga(population: int = 15, t_final: float = 10.0, seed: int = 0) -> 
 
 
 def _ga_speed(gains: np.ndarray, config) -> dict:
-    from quadlib.ga import DIVERGED_COST, total_cost
-    from quadlib.scenarios import chapter4_x0
+    from quadlib.simulation.scenarios import chapter4_x0
+    from quadlib.tuning.ga import DIVERGED_COST, total_cost
 
     reference, x0 = chapter4_reference(), chapter4_x0()
     total_cost(gains[:2], reference, x0, replace(config, t_final=10 * config.dt))      # warm-up (builds)
@@ -291,7 +291,7 @@ def benchmark_long_run(t_final: float = 600.0, seed: int = 0) -> dict:
     event counts, the wall time, and memory: resident set size before/after and the process peak, next to
     the size of the result's arrays (what the run is expected to keep).
     """
-    from quadlib.multi import FormationScenario, run_formation
+    from quadlib.simulation.formation import FormationScenario, run_formation
 
     t_final = positive("t_final", t_final)
     sc = FormationScenario.thesis("pd", estimator=True, t_final=t_final, seed=seed)
@@ -318,7 +318,7 @@ def benchmark_long_run(t_final: float = 600.0, seed: int = 0) -> dict:
 
 
 def _scenario(steps: int, horizon: int) -> dict:
-    return {"reference": "chapter-4 helix, square yaw (quadlib.reference.chapter4_reference)",
+    return {"reference": "chapter-4 helix, square yaw (quadlib.vehicle.reference.chapter4_reference)",
             "x0": _x0().tolist(), "dt_s": BENCH_DT, "steps": steps, "horizon": horizon,
             "weights": "Table 4.4 (Q = diag(1,...,1,0), R = I)", "casadi": ca.__version__,
             "cpu_count": os.cpu_count(), "timing": "wall clock of NMPC.solve per control period, first excluded"}
@@ -453,7 +453,7 @@ def main(quick: bool = False, output: Path | None = None) -> int:
     Quick mode (CI) uses N = 20, 20 control periods, a 0.5 s formation and 1 s GA simulations and skips the
     long run.  Returns 0 when every section ran (targets not met are reported, not errors), 1 otherwise.
     """
-    from quadlib.paths import RESULTS_DIR
+    from quadlib.core.paths import RESULTS_DIR
 
     cfg = QUICK if quick else FULL
     default_backend = NMPCSettings().backend

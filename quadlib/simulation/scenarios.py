@@ -11,15 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
-from quadlib.choices import PD_DT
-from quadlib.ekf import EKF, EKFSettings
-from quadlib.model import N_STATES, State
-from quadlib.nmpc import NMPC, NMPCController, NMPCSettings
-from quadlib.noise import NoiseModel
-from quadlib.params import InputLimits, QuadParams
-from quadlib.pd import CascadePD, PDGains
-from quadlib.reference import chapter4_reference
-from quadlib.sim import Result, run_closed_loop
+from quadlib.control.nmpc import NMPC, NMPCController, NMPCSettings
+from quadlib.control.pd import PD_DT, CascadePD, PDGains
+from quadlib.estimation.ekf import EKF, EKFSettings
+from quadlib.estimation.noise import NoiseModel
+from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.vehicle.model import N_STATES, State
+from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.reference import chapter4_reference
+
+#: Simulation length of the chapter-4 and chapter-5 runs [s] (the thesis never states it; a listed choice).
+T_FINAL_DEFAULT = 60.0
 
 
 def chapter4_x0() -> np.ndarray:
@@ -43,7 +45,7 @@ def run_chapter4_pd(gains: PDGains, t_final: float, params: QuadParams = QuadPar
                     seed: int = 0, faults=None) -> Result:
     """Cascade PD (control period ``PD_DT``) on the section-4.5 scenario, full-state or EKF-based.
 
-    ``faults``: optional :class:`quadlib.faults.FaultSchedule` (measurement faults need ``ekf=True``).
+    ``faults``: optional :class:`quadlib.simulation.faults.FaultSchedule` (measurement faults need ``ekf=True``).
     """
     reference = chapter4_reference(params=params)
     controller = CascadePD(gains, reference, PD_DT, params, limits)

@@ -1,7 +1,7 @@
-"""Extended Kalman filter of thesis section 4.4, eqs. (4.63)-(4.79), on the model of :mod:`quadlib.model`.
+"""Extended Kalman filter of thesis section 4.4, eqs. (4.63)-(4.79), on the model of :mod:`quadlib.vehicle.model`.
 
 Prediction model
-    The filter propagates the estimate with :func:`quadlib.model.discrete_dynamics`, by default one explicit
+    The filter propagates the estimate with :func:`quadlib.vehicle.model.discrete_dynamics`, by default one explicit
     Euler step per sample as in (4.65): ``f(X, U) = X + T F(X, U)``.  Its transition Jacobian
     ``Phi = df/dX`` is obtained by CasADi automatic differentiation of that same function (built once per
     parameter set / sampling time), so the filter, the NMPC and the plant share one definition of (3.30).
@@ -42,13 +42,23 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from quadlib._validate import finite_array, non_negative, positive, positive_int, psd_matrix, spd_matrix
-from quadlib.model import (MEASURED_STATES, N_INPUTS, N_STATES, STATE_NAMES, THETA_SINGULAR,
-                           SingularityError, State, casadi_dynamics, discrete_dynamics, h_mes,
-                           measurement_matrix)
-from quadlib.model import wrap_to_pi
-from quadlib.noise import NoiseModel, Z_PSI
-from quadlib.params import QuadParams
+from quadlib.core.validate import finite_array, non_negative, positive, positive_int, psd_matrix, spd_matrix
+from quadlib.estimation.noise import Z_PSI, NoiseModel
+from quadlib.vehicle.model import (
+    MEASURED_STATES,
+    N_INPUTS,
+    N_STATES,
+    STATE_NAMES,
+    THETA_SINGULAR,
+    SingularityError,
+    State,
+    casadi_dynamics,
+    discrete_dynamics,
+    h_mes,
+    measurement_matrix,
+    wrap_to_pi,
+)
+from quadlib.vehicle.params import QuadParams
 
 N_MEAS = len(MEASURED_STATES)
 
@@ -311,7 +321,8 @@ class EKF:
     last_innovation : last innovation nu = z - h_mes(x^-) (6,), NaN where not fused
     last_status : ``'fused'``, ``'partial'``, ``'rejected_nan'`` or ``'rejected_gate'``
 
-    In the closed loop of :func:`quadlib.sim.run_closed_loop` the filter is called ``update(z_k)`` then
+    In the closed loop of :func:`quadlib.simulation.closed_loop.run_closed_loop` the filter is called
+    ``update(z_k)`` then
     ``predict(u_k)`` once per control period.
     """
 

@@ -1,4 +1,5 @@
-"""Deterministic fault injection for the closed loops of :mod:`quadlib.sim` and :mod:`quadlib.multi`.
+"""Deterministic fault injection for the closed loops of :mod:`quadlib.simulation.closed_loop` and
+:mod:`quadlib.simulation.formation`.
 
 A fault is a frozen, validated dataclass with a start time and a duration in seconds, and (in a formation run)
 the name of the agent it hits.  A :class:`FaultSchedule` is a tuple of faults; the simulation engines turn it
@@ -22,7 +23,7 @@ Faults (``start``/``time``/``duration`` in [s], on the sample grid ``t_k = k dt`
   commanded at the fault's first step) (``fault_stuck_actuator_steps``).  Applied before any thrust loss.
 * :class:`PredictionLoss` -- the leader's NMPC prediction P_{L,X}(k) does not reach the follower(s); an NMPC
   follower in ``'prediction'`` mode falls back to the naive reference (the leader's current state held
-  constant, :func:`quadlib.formation.naive_leader_prediction`) for those steps
+  constant, :func:`quadlib.formation.references.naive_leader_prediction`) for those steps
   (``fault_prediction_loss_steps``, counted per follower).  Formation runs only.
 
 Timing convention: a fault with start ``s`` and duration ``d`` is active at every sample ``t_k`` with
@@ -40,8 +41,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from quadlib._validate import finite_scalar, non_negative, positive, positive_int
-from quadlib.model import INPUT_NAMES, MEASURED_STATES, N_INPUTS, STATE_NAMES
+from quadlib.core.validate import finite_scalar, non_negative, positive, positive_int
+from quadlib.vehicle.model import INPUT_NAMES, MEASURED_STATES, N_INPUTS, STATE_NAMES
 
 #: Measurement channels of (3.29) and the components of z = [x y z phi theta psi] they carry.
 MEASUREMENT_CHANNELS = {"gps": (0, 1, 2), "ahrs": (3, 4, 5)}

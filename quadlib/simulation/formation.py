@@ -4,7 +4,8 @@
 EKF on/off, noise, seed, duration, control period); :func:`run_formation` simulates it and returns a
 :class:`FormationResult` that saves to and loads from ONE ``.npz`` file without re-simulating.
 
-Per control period ``k`` (time ``t_k = k dt``), following the conventions of :func:`quadlib.sim.run_closed_loop`:
+Per control period ``k`` (time ``t_k = k dt``), following the conventions of
+:func:`quadlib.simulation.closed_loop.run_closed_loop`:
 
 1. every agent measures ``z = h_mes(x) + v`` (when a noise model is given) and, with the estimator on, its
    own EKF fuses it; the FEEDBACK state of an agent is its EKF estimate (estimator on) or its true state;
@@ -23,8 +24,9 @@ Random numbers: ONE ``numpy.random.default_rng(seed)`` per run, from which one i
 agent (leader first, then the followers in order) is spawned with ``Generator.spawn``; an agent's
 measurement and process noise are drawn from its own stream only.
 
-Faults (:mod:`quadlib.faults`, ``FormationScenario.faults``) act inside this loop, per agent: measurement
-faults on z before the EKF update (step 1), a :class:`quadlib.faults.PredictionLoss` replaces P_{L,X}(k) by the
+Faults (:mod:`quadlib.simulation.faults`, ``FormationScenario.faults``) act inside this loop, per agent: measurement
+faults on z before the EKF update (step 1), a :class:`quadlib.simulation.faults.PredictionLoss` replaces P_{L,X}(k) by
+the
 naive prediction for the NMPC followers it hits (step 3), actuator faults sit between each agent's command and
 its plant (step 4; the EKFs predict with the commands).  They draw no random numbers.
 
@@ -47,16 +49,16 @@ from typing import Any
 
 import numpy as np
 
-from quadlib._validate import finite_array, non_negative, positive
-from quadlib.faults import FaultSchedule
-from quadlib.follower import FollowerPD, FollowerPDGains
-from quadlib.formation import (FormationGeometry, desired_position, follower_reference_horizon,
-                               formation_error, naive_leader_prediction, relative_position)
-from quadlib.model import MEASURED_STATES, N_INPUTS, N_STATES, State, plant_step, plant_substeps
-from quadlib.params import InputLimits, QuadParams
-from quadlib.pd import CascadePD, PDGains
-from quadlib.reference import chapter5_leader_reference
-from quadlib.sim import Result
+from quadlib.control.pd import CascadePD, PDGains
+from quadlib.core.validate import finite_array, non_negative, positive
+from quadlib.formation.follower_pd import FollowerPD, FollowerPDGains
+from quadlib.formation.geometry import FormationGeometry, desired_position, formation_error, relative_position
+from quadlib.formation.references import follower_reference_horizon, naive_leader_prediction
+from quadlib.simulation.closed_loop import Result
+from quadlib.simulation.faults import FaultSchedule
+from quadlib.vehicle.model import MEASURED_STATES, N_INPUTS, N_STATES, State, plant_step, plant_substeps
+from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.reference import chapter5_leader_reference
 
 #: Controller types an agent can use.
 CONTROLLERS = ("pd", "nmpc")
@@ -111,29 +113,30 @@ class FormationScenario:
     ----------
     leader : :class:`AgentSpec` of the leader (tracks ``reference``)
     followers : one :class:`AgentSpec` per follower, in the order of ``geometry.offsets``
-    geometry : :class:`quadlib.formation.FormationGeometry` (offsets lambda^d, yaw offsets, K)
+    geometry : :class:`quadlib.formation.geometry.FormationGeometry` (offsets lambda^d, yaw offsets, K)
     t_final : simulated duration [s];  dt : control period of every agent [s]
     follower_reference : ``'prediction'`` (reference horizon from the leader NMPC's predicted states,
         (5.60)-(5.64); needs an NMPC leader) or ``'naive'`` (the leader's current state held constant over
         the horizon); used by NMPC followers only
     estimator : run one EKF per agent and feed every controller and the formation controller with estimates
-    noise : true noise (``quadlib.noise.NoiseModel``); required when ``estimator``; ``None`` = no noise
-    ekf : ``quadlib.ekf.EKFSettings`` (same for all agents, ``dt`` must equal ``dt``); ``None`` -> thesis (4.79)
-    nmpc : ``quadlib.nmpc.NMPCSettings`` of an NMPC leader (``dt`` must equal ``dt``); ``None`` -> Table 4.4
+    noise : true noise (``quadlib.estimation.noise.NoiseModel``); required when ``estimator``; ``None`` = no noise
+    ekf : ``quadlib.estimation.ekf.EKFSettings`` (same for all agents, ``dt`` must equal ``dt``); ``None`` -> thesis
+        (4.79)
+    nmpc : ``quadlib.control.nmpc.NMPCSettings`` of an NMPC leader (``dt`` must equal ``dt``); ``None`` -> Table 4.4
         (the module's defaults) at ``dt``
     follower_nmpc : ``NMPCSettings`` of NMPC followers; ``None`` -> ``nmpc`` with Q = I (Table 5.2 prints 11
         ones for 12 states; we read the missing entry as 1 too, so the yaw-rate reference r = psi'^ref of
         the formation controller is tracked).  In ``'prediction'`` mode its horizon must not exceed the
         leader's (the first N_F + 1 rows of P_{L,X}(k) are used)
     follower_pd_rate, follower_feedforward_tau : ``reference_rate`` and ``feedforward_tau`` [s] of the
-        follower PD (see :class:`quadlib.follower.FollowerPD`)
+        follower PD (see :class:`quadlib.formation.follower_pd.FollowerPD`)
     leader_gains : cascade PD gains of a PD leader (Table 4.3)
     follower_gains : velocity PD gains of PD followers (Table 5.1)
     limits : input saturations (Tables 4.3 / 5.1)
     reference : the leader's reference (``states(t)``); ``None`` -> section 5.3 helix with psi = 0
     seed : seed of the run's single ``numpy.random.Generator``
     record_horizons : keep every NMPC agent's predicted states and reference horizon at every step
-    faults : :class:`quadlib.faults.FaultSchedule` (or an iterable of faults) naming the agents they hit;
+    faults : :class:`quadlib.simulation.faults.FaultSchedule` (or an iterable of faults) naming the agents they hit;
         measurement faults need ``estimator=True``; a ``PredictionLoss`` needs NMPC followers in
         ``'prediction'`` mode
     """
@@ -216,21 +219,22 @@ class FormationScenario:
         elif not hasattr(self.reference, "states"):
             raise ValueError(f"FormationScenario.reference must provide states(t), got {type(self.reference).__name__}")
         if self.estimator:
-            from quadlib.ekf import EKFSettings
+            from quadlib.estimation.ekf import EKFSettings
             if self.ekf is None:
                 object.__setattr__(self, "ekf", EKFSettings.thesis_4_79(dt))
             elif not isinstance(self.ekf, EKFSettings):
                 raise ValueError(f"FormationScenario.ekf must be an EKFSettings, got {type(self.ekf).__name__}")
             if abs(self.ekf.dt - dt) > 1e-12:
                 raise ValueError(f"FormationScenario.ekf.dt={self.ekf.dt} must equal the control period dt={dt}")
-        from quadlib.follower import REFERENCE_RATES
+        from quadlib.formation.follower_pd import REFERENCE_RATES
         if self.follower_pd_rate not in REFERENCE_RATES:
             raise ValueError(f"FormationScenario.follower_pd_rate must be one of {REFERENCE_RATES}, "
                              f"got {self.follower_pd_rate!r}")
         non_negative("FormationScenario.follower_feedforward_tau", self.follower_feedforward_tau)
         if any(a.controller == "nmpc" for a in self.agents):
             from dataclasses import replace
-            from quadlib.nmpc import NMPCSettings
+
+            from quadlib.control.nmpc import NMPCSettings
             if self.nmpc is None:
                 object.__setattr__(self, "nmpc", NMPCSettings(dt=dt))
             if self.follower_nmpc is None:
@@ -277,13 +281,13 @@ class FormationScenario:
         """The section 5.3 run: leader at the origin on the helix, F1 at (-1, -1, 0) and F2 at (-1, 1, 0) in the
         'V' of :meth:`FormationGeometry.thesis_v_shape`, every agent with ``controller``.
 
-        ``dt`` defaults to 0.01 s for PD (``quadlib.choices.PD_DT``) and 0.05 s for NMPC (Table 5.2).  With
+        ``dt`` defaults to 0.01 s for PD (``quadlib.control.pd.PD_DT``) and 0.05 s for NMPC (Table 5.2).  With
         ``estimator=True`` and no ``noise`` override, the project's default ``NoiseModel()`` is injected.
         """
         if dt is None:
             dt = 0.05 if controller == "nmpc" else 0.01
         if estimator and "noise" not in overrides:
-            from quadlib.noise import NoiseModel
+            from quadlib.estimation.noise import NoiseModel
             overrides["noise"] = NoiseModel()
         return cls(leader=AgentSpec("L", _initial_state((0.0, 0.0, 0.0)), controller),
                    followers=(AgentSpec("F1", _initial_state((-1.0, -1.0, 0.0)), controller),
@@ -374,7 +378,7 @@ class FormationResult:
     solve_success : (K, n) int8: 1 solved, 0 solver failure, -1 (``NOT_NMPC``) agent without NMPC
 
     fault_flags : per fault kind of the run's schedule, a boolean (K+1, n) array: that fault is active on
-        agent i at t_k (:mod:`quadlib.faults`)
+        agent i at t_k (:mod:`quadlib.simulation.faults`)
 
     counters : per agent name, event counts (EKF, NMPC statuses, the ``fault_*`` counters);  meta : the
     scenario description (JSON)
@@ -445,7 +449,8 @@ class FormationResult:
         return np.sqrt(np.mean(np.sum(e[mask][..., :2] ** 2, axis=-1), axis=0))
 
     def agent_result(self, agent: int | str) -> Result:
-        """One agent's run as a single-agent :class:`quadlib.sim.Result` (for the chapter-4 metrics/plots)."""
+        """One agent's run as a single-agent :class:`quadlib.simulation.closed_loop.Result` (for the chapter-4
+        metrics/plots)."""
         i = self.index(agent) if isinstance(agent, str) else int(agent)
         info = {}
         if self.solve_success[:, i].min() != NOT_NMPC:
@@ -497,7 +502,7 @@ class _LeaderNMPC:
     """Leader NMPC on its reference sampled over the horizon (thesis section 4.3)."""
 
     def __init__(self, settings, params, limits, reference):
-        from quadlib.nmpc import NMPC
+        from quadlib.control.nmpc import NMPC
         self.nmpc = NMPC(settings, params, limits)
         self.reference = reference
         self.offsets = settings.dt * np.arange(settings.horizon + 1)
@@ -510,7 +515,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     """Simulate ``scenario`` (see the module docstring for the per-step order) and return the result.
 
     ``progress`` shows a tqdm bar.  The run's wall time is attached as ``result.wall_time_s`` (kept out of
-    ``meta``, which is deterministic).  Raises :class:`quadlib.model.SingularityError` if an agent diverges.
+    ``meta``, which is deterministic).  Raises :class:`quadlib.vehicle.model.SingularityError` if an agent diverges.
     """
     if not isinstance(scenario, FormationScenario):
         raise ValueError(f"scenario must be a FormationScenario, got {type(scenario).__name__}")
@@ -527,7 +532,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     injectors = [sc.faults.injector(dt, n_steps, a.name, a.name in prediction_followers) for a in agents]
     ekfs = None
     if sc.estimator:
-        from quadlib.ekf import EKF
+        from quadlib.estimation.ekf import EKF
         ekfs = [EKF(sc.ekf, params, np.asarray(a.x0)) for a in agents]
 
     # controllers
@@ -547,7 +552,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     follower_ctrl = []
     for a in sc.followers:
         if a.controller == "nmpc":
-            from quadlib.nmpc import NMPC
+            from quadlib.control.nmpc import NMPC
             follower_ctrl.append(NMPC(sc.follower_nmpc, params, lim))
         else:
             follower_ctrl.append(FollowerPD(sc.follower_gains, dt, params, lim, sc.follower_pd_rate,

@@ -9,7 +9,7 @@ The optimal control problem solved every control period k is the NLP (4.53)/(4.5
                 |phi_j|, |theta_j| <= tilt_ref_max,  j = 1..N                      (4.62)
 
 with f the explicit-Euler discretisation (4.47) of the model (3.30) (or RK4, optional), taken from
-:func:`quadlib.model.discrete_dynamics`: the NMPC never re-derives the equations.
+:func:`quadlib.vehicle.model.discrete_dynamics`: the NMPC never re-derives the equations.
 
 Layout of the NLP (built once, as CasADi SX, and checked against its own index maps):
 
@@ -105,9 +105,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from quadlib._validate import finite_array, positive, positive_int, psd_matrix, spd_matrix
-from quadlib.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
-from quadlib.params import InputLimits, QuadParams
+from quadlib.core.validate import finite_array, positive, positive_int, psd_matrix, spd_matrix
+from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
+from quadlib.vehicle.params import InputLimits, QuadParams
 
 #: Solver backends (see the module docstring).
 BACKENDS = ("ipopt", "fatrop", "rti", "sqp")
@@ -914,7 +914,7 @@ class NMPC:
 
 
 class NMPCController:
-    """Closed-loop wrapper of :class:`NMPC` implementing the :mod:`quadlib.sim` controller protocol.
+    """Closed-loop wrapper of :class:`NMPC` implementing the :mod:`quadlib.simulation.closed_loop` controller protocol.
 
     At time ``t`` [s] the reference horizon is ``reference.states(t + T * arange(N+1))`` (R_X(k) of
     (4.38), T = ``nmpc.settings.dt``), the NLP is solved and the first control is returned.

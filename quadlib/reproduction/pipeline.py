@@ -19,8 +19,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from quadlib.paths import NOTEBOOKS_DIR, REPO_ROOT, REPORTS_DIR
-from quadlib.results import atomic_write_text
+from quadlib.core.io import atomic_write_text
+from quadlib.core.paths import NOTEBOOKS_DIR, REPO_ROOT, REPORTS_DIR
 
 
 @dataclass(frozen=True)

@@ -48,8 +48,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from quadlib._validate import finite_array, non_negative, positive
-from quadlib.model import MEASURED_STATES, N_STATES, State, h_mes, wrap_to_pi
+from quadlib.core.validate import finite_array, non_negative, positive
+from quadlib.vehicle.model import MEASURED_STATES, N_STATES, State, h_mes, wrap_to_pi
 
 #: Velocity states that receive the random accelerations.
 VELOCITY_STATES = (State.XDOT, State.YDOT, State.ZDOT)

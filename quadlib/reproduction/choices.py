@@ -9,13 +9,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadlib.ga import GAConfig
-from quadlib.metrics import ANGLE_SCALE, DEFAULT_WINDOW_S, SETTLING_THRESHOLD
-from quadlib.nmpc import Q_TABLE_4_4
-from quadlib.model import PLANT_MAX_STEP
-from quadlib.noise import NoiseModel
-from quadlib.params import InputLimits, QuadParams
-from quadlib.reference import YawSquareWave
+from quadlib.control.nmpc import Q_TABLE_4_4
+from quadlib.control.pd import PD_DT
+from quadlib.estimation.noise import NoiseModel
+from quadlib.reproduction.metrics import ANGLE_SCALE, DEFAULT_WINDOW_S, SETTLING_THRESHOLD
+from quadlib.simulation.scenarios import T_FINAL_DEFAULT
+from quadlib.tuning.ga import GAConfig
+from quadlib.vehicle.model import PLANT_MAX_STEP
+from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.reference import YawSquareWave
 
 
 @dataclass(frozen=True)
@@ -24,12 +26,6 @@ class Choice:
     thesis: str
     ours: str
     why: str
-
-
-#: Simulation length of the chapter-4 and chapter-5 runs [s] (the thesis never states it).
-T_FINAL_DEFAULT = 60.0
-#: Cascade-PD control period [s] (the thesis does not state it).
-PD_DT = 0.01
 
 
 def all_choices() -> list[Choice]:
@@ -70,7 +66,7 @@ def all_choices() -> list[Choice]:
                f"{np.rad2deg(noise.ahrs_sigma_roll_pitch):g} deg (roll, pitch), "
                f"{np.rad2deg(noise.ahrs_sigma_yaw):g} deg (yaw)",
                "RTK-grade GPS: with metre-class GPS the thesis's filter (4.79) + PD loses the vehicle "
-               "(the thrust has 0.14 N of headroom); `quadlib.noise`"),
+               "(the thrust has 0.14 N of headroom); `quadlib.estimation.noise`"),
         Choice("Injected process noise", "not given (wind neglected)",
                f"random accelerations {noise.accel_sigma:g} m s^-1.5, angular accelerations "
                f"{noise.ang_accel_sigma:g} rad s^-1.5",
@@ -81,7 +77,8 @@ def all_choices() -> list[Choice]:
                "CasADi automatic differentiation", "notebook 04 shows the differences numerically"),
         Choice("Error (%)", "not defined",
                f"100 RMS(e) over the last {DEFAULT_WINDOW_S:g} s / max |reference|",
-               "steady-state relative tracking accuracy; the transient is measured by T_r; `quadlib.metrics`"),
+               "steady-state relative tracking accuracy; the transient is measured by T_r; "
+               "`quadlib.reproduction.metrics`"),
         Choice("T_r(5%)", "not defined",
                f"time after which |e| stays below {SETTLING_THRESHOLD:.0%} of its peak (yaw: first step)",
                "the classical 5 % settling time applied to the tracking error"),

@@ -3,12 +3,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
-from quadlib.paths import THESIS_REPORTED
+from quadlib.core.io import atomic_write_text
+from quadlib.core.paths import THESIS_REPORTED
 
 #: Significant digits kept in result JSON (deterministic text, no spurious last-bit noise).
 SIGNIFICANT_DIGITS = 10
@@ -28,21 +27,6 @@ def _round(obj: Any) -> Any:
     if hasattr(obj, "item") and callable(obj.item):  # numpy scalar
         return _round(obj.item())
     return obj
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def write_json(results_dir: str | Path, name: str, data: Any) -> Path:

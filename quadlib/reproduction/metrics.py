@@ -35,7 +35,8 @@ Overshoot (%) -- :func:`overshoot_pct`
     step reference, so only psi gets an overshoot (``None`` for x, y, z: the thesis's "/").
 
 This module knows nothing of CasADi or of the controllers: it works on arrays and on anything shaped like
-:class:`quadlib.sim.Result` (``t``, ``x``, ``x_ref``, and ``x_hat``, ``P_diag`` for estimation metrics).
+:class:`quadlib.simulation.closed_loop.Result` (``t``, ``x``, ``x_ref``, and ``x_hat``, ``P_diag`` for estimation
+metrics).
 """
 from __future__ import annotations
 
@@ -45,8 +46,8 @@ from typing import Iterable, Sequence
 import control
 import numpy as np
 
-from quadlib._validate import finite_scalar, positive
-from quadlib.model import N_STATES, STATE_NAMES, State, wrap_to_pi
+from quadlib.core.validate import finite_scalar, positive
+from quadlib.vehicle.model import N_STATES, STATE_NAMES, State, wrap_to_pi
 
 #: Threshold of T_r(5%): the error band is 5 % of the peak error.
 SETTLING_THRESHOLD = 0.05
@@ -324,7 +325,8 @@ def fraction_within_3sigma(result, states: Sequence = (State.X, State.Y, State.Z
 
 def follower_tracking_table(result, follower: int, window: float | None = None,
                             threshold: float = SETTLING_THRESHOLD) -> dict[str, dict[str, float | None]]:
-    """Table 5.3/5.4 metrics of follower ``follower`` (1 = F1) of a :class:`quadlib.multi.FormationResult`.
+    """Table 5.3/5.4 metrics of follower ``follower`` (1 = F1) of a
+    :class:`quadlib.simulation.formation.FormationResult`.
 
     Axes x, y, z, psi (against the follower's reference: positions of (5.64), the leader's altitude and
     heading) and the velocity loops xdot, ydot (earth frame, against the formation controller's references)
@@ -332,7 +334,7 @@ def follower_tracking_table(result, follower: int, window: float | None = None,
     :func:`tracking_table`; the yaw reference is identically 0 in the thesis scenario, so its Error (%) is
     normalised by :data:`ANGLE_SCALE` instead of max|psi_ref|.  No overshoot (the thesis prints none).
     """
-    from quadlib.model import euler_rates
+    from quadlib.vehicle.model import euler_rates
 
     t = _time_vector(result.t)
     i = int(follower)

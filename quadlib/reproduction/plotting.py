@@ -1,6 +1,7 @@
 """Thesis-numbered figures from simulation results, in one style, saved reproducibly.
 
-Computing and plotting are separate: every function here takes a :class:`quadlib.sim.Result` (or arrays)
+Computing and plotting are separate: every function here takes a
+:class:`quadlib.simulation.closed_loop.Result` (or arrays)
 and returns a Matplotlib figure; :func:`save_figure` writes it as ``figures/fig_4_6.png`` etc. with the PNG
 metadata stripped so that reruns are byte-identical.
 """
@@ -11,7 +12,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from quadlib.model import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS, State
+from quadlib.vehicle.model import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS, State
 
 STYLE = {
     "figure.dpi": 100,
@@ -188,7 +189,7 @@ def plot_formation_errors(fr, follower: int, title: str):
 
 def plot_velocity_tracking(fr, follower: int, title: str):
     """Follower velocities against the formation controller's references (Figures 5.9, 5.19)."""
-    from quadlib.model import euler_rates
+    from quadlib.vehicle.model import euler_rates
     i = follower
     x, x_ref = fr.x[:, i], fr.x_ref[:, i]
     fig, axes = plt.subplots(3, 1, figsize=(7, 5.5), sharex=True)
@@ -315,13 +316,13 @@ def mark_faults(target, t, flags, label: str | None = "fault", color: str = "C3"
     ``target`` : a Matplotlib ``Axes``, an array/list of them, or a ``Figure`` (all its 2-D axes; 3-D axes are
     skipped).  ``t`` : (K+1,) sample times [s]; ``flags`` : (K+1,) booleans on that grid (e.g.
     ``result.fault_flags['gps_dropout']``, or a column of a formation result's flags), a flag at t_k shading
-    [t_k, t_{k+1}) (:func:`quadlib.faults.fault_intervals`).  ``label`` goes on the first span of each axes
+    [t_k, t_{k+1}) (:func:`quadlib.simulation.faults.fault_intervals`).  ``label`` goes on the first span of each axes
     (for its legend).  Returns the created patches (empty if no flag is set).
     """
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from quadlib.faults import fault_intervals
+    from quadlib.simulation.faults import fault_intervals
 
     if isinstance(target, Figure):
         axes = [ax for ax in target.axes if ax.name != "3d"]

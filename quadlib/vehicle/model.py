@@ -19,8 +19,8 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from quadlib._validate import finite_array, positive, positive_int
-from quadlib.params import QuadParams
+from quadlib.core.validate import finite_array, positive, positive_int
+from quadlib.vehicle.params import QuadParams
 
 
 class State(IntEnum):

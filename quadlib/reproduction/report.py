@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from quadlib.results import fmt, markdown_table, read_json, thesis_reported, write_json, write_markdown
+from quadlib.reproduction.results import fmt, markdown_table, read_json, thesis_reported, write_json, write_markdown
 
 #: Tables compared cell by cell: reported.json key -> kind of table.
 GAIN_TABLES = ("table_4_3_leader_pd", "table_5_1_follower_pd")

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from quadlib._validate import finite_scalar, positive
-from quadlib.model import N_STATES, State
-from quadlib.params import QuadParams
+from quadlib.core.validate import finite_scalar, positive
+from quadlib.vehicle.model import N_STATES, State
+from quadlib.vehicle.params import QuadParams
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,7 @@ class YawSquareWave:
     """Square yaw reference psi_ref(t) [rad] of section 4.5.
 
     The thesis calls psi_ref "a square signal" without amplitude or period (our choice, documented in
-    ``quadlib.choices``): ``high`` for the first half of each period, ``low`` for the second half.
+    ``quadlib.reproduction.choices``): ``high`` for the first half of each period, ``low`` for the second half.
 
     Attributes
     ----------

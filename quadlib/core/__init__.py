@@ -1,0 +1,1 @@
+"""Basement shared by every layer: validation helpers, repository paths, atomic file writing."""

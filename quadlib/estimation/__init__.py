@@ -1,0 +1,1 @@
+"""State estimation (thesis section 4.4): the injected noise and the Extended Kalman Filter."""
