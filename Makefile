@@ -1,6 +1,7 @@
 # quadlib: two commands on a fresh machine — `make reproduce` and `make test` (both set up .venv themselves).
 PYTHON ?= python3.11
-VENV := .venv
+# One virtual environment per interpreter: `make test PYTHON=python3.12` builds and uses .venv-python3.12.
+VENV ?= $(if $(filter python3.11,$(PYTHON)),.venv,.venv-$(notdir $(PYTHON)))
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MPLBACKEND := Agg
@@ -10,7 +11,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 .PHONY: reproduce test smoke lab bench venv clean-reports
 
 $(STAMP): requirements.txt pyproject.toml
-	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (quadlib needs Python 3.11)"; exit 1; }
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (quadlib supports Python 3.11-3.13)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip==26.3
 	$(PY) -m pip install --quiet -r requirements.txt
