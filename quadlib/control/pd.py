@@ -24,7 +24,7 @@ import numpy as np
 
 from quadlib.core.validate import finite_array, non_negative, positive
 from quadlib.vehicle.model import State, euler_rates, wrap_to_pi
-from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.params import InputLimits, QuadParams, check_hover_feasible
 from quadlib.vehicle.reference import Helix
 
 #: Cascade-PD control period [s] (the thesis does not state it; a choice listed in quadlib.reproduction.choices).
@@ -109,8 +109,11 @@ class CascadePD:
         if np.any(g < 0):
             raise ValueError(f"gains must be >= 0, got minimum {g.min()}")
         self.gains = g
+        if not callable(getattr(reference, "states", None)):
+            raise ValueError(f"CascadePD.reference must have a states(t) method (e.g. a Helix), got {reference!r}")
         self.reference = reference
         self.dt = positive("dt", dt)
+        check_hover_feasible(params, limits, "CascadePD")
         self.params = params
         self.limits = limits
         self.reset()

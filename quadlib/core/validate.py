@@ -23,12 +23,30 @@ def non_negative(name: str, value: Any) -> float:
 
 
 def finite_scalar(name: str, value: Any) -> float:
+    """Return ``value`` as a float if it is a finite real number (not a bool, string or complex)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
     v = float(value)
     if not math.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return v
+
+
+def in_range(name: str, value: Any, low: float, high: float, unit: str = "") -> float:
+    """Return ``value`` as a float if it is finite and ``low <= value <= high``; the error states the range."""
+    v = finite_scalar(name, value)
+    if not low <= v <= high:
+        unit = f" {unit}" if unit else ""
+        raise ValueError(f"{name} must lie in [{low:g}, {high:g}]{unit}, got {value!r}")
+    return v
+
+
+def instance_of(name: str, value: Any, cls: type | tuple[type, ...]) -> Any:
+    """Return ``value`` if it is a ``cls``, else raise ``ValueError`` naming the field and both types."""
+    if not isinstance(value, cls):
+        allowed = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
+        raise ValueError(f"{name} must be a {allowed}, got {value!r} ({type(value).__name__})")
+    return value
 
 
 def positive_int(name: str, value: Any, minimum: int = 1) -> int:
@@ -40,7 +58,13 @@ def positive_int(name: str, value: Any, minimum: int = 1) -> int:
 
 
 def finite_array(name: str, value: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
-    """Return ``value`` as a float array of the given shape with only finite entries."""
+    """Return ``value`` as a float array of the given shape with only finite real entries."""
+    try:
+        complex_input = np.iscomplexobj(value)  # complex scalars, arrays and lists holding a complex entry
+    except (TypeError, ValueError):
+        complex_input = False  # ragged or non-numeric: reported below
+    if complex_input:
+        raise ValueError(f"{name} must be real, got the complex value {value!r}")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -54,7 +78,7 @@ def finite_array(name: str, value: Any, shape: tuple[int, ...] | None = None) ->
 
 
 def _symmetric_matrix(name: str, value: Any, n: int, strict: bool) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = finite_array(name, value)
     if arr.ndim == 1:
         arr = np.diag(finite_array(name, arr, (n,)))
     arr = finite_array(name, arr, (n, n))

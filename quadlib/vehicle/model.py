@@ -67,6 +67,16 @@ class SingularityError(RuntimeError):
     """Raised when the pitch angle reaches the Euler-angle singularity theta = +-pi/2 of (3.20)."""
 
 
+def check_not_singular(theta, where: str) -> None:
+    """Raise :class:`SingularityError` if any pitch angle ``theta`` [rad] is at the singularity of (3.20)."""
+    magnitude = np.abs(np.asarray(theta, dtype=float))
+    if np.any(magnitude >= THETA_SINGULAR):  # NaN is left to the finiteness checks
+        worst = float(np.nanmax(magnitude))
+        raise SingularityError(
+            f"{where}: pitch angle at the Euler-angle singularity |theta| >= pi/2 (|theta| = {worst:.4f} rad); "
+            f"eq. (3.20) is undefined there")
+
+
 def _rhs_components(x, u, p: QuadParams, sin, cos, tan) -> list:
     """Right-hand side F(X, U) of eq. (3.30), one entry per state, for any array/symbol library."""
     phi, theta, psi = x[State.PHI], x[State.THETA], x[State.PSI]
@@ -129,6 +139,7 @@ def dynamics(x, u, params: QuadParams = QuadParams()):
         raise ValueError(f"x must have last dimension 12 (state of eq. 3.24), got shape {x_arr.shape}")
     if u_arr.shape[-1:] != (N_INPUTS,):
         raise ValueError(f"u must have last dimension 4 (input of eq. 3.25), got shape {u_arr.shape}")
+    check_not_singular(x_arr[..., State.THETA], "dynamics")
     return dynamics_unchecked(x_arr, u_arr, params)
 
 
@@ -198,10 +209,7 @@ def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, subs
     """
     step = discrete_dynamics(params, float(dt), "rk4", substeps or plant_substeps(dt))
     x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T)).T.reshape(np.shape(x))
-    if np.any(np.abs(x_next[..., State.THETA]) >= THETA_SINGULAR):
-        raise SingularityError(
-            f"pitch angle reached the Euler-angle singularity |theta| >= pi/2 (theta = "
-            f"{np.max(np.abs(x_next[..., State.THETA])):.4f} rad); eq. (3.20) is undefined there")
+    check_not_singular(x_next[..., State.THETA], "plant_step")
     if not np.all(np.isfinite(x_next)):
         raise FloatingPointError("plant state became non-finite")
     return x_next
@@ -232,6 +240,7 @@ def euler_rate_matrix(phi: float, theta: float) -> np.ndarray:
 
 def euler_rate_matrix_inverse(phi: float, theta: float) -> np.ndarray:
     """E^-1 of eq. (3.20): Euler-angle rates from body rates (theta != +-pi/2)."""
+    check_not_singular(theta, "euler_rate_matrix_inverse")
     return np.array([
         [1.0, np.sin(phi) * np.tan(theta), np.cos(phi) * np.tan(theta)],
         [0.0, np.cos(phi), -np.sin(phi)],
@@ -248,6 +257,7 @@ def wrap_to_pi(a):
 def euler_rates(x: np.ndarray) -> np.ndarray:
     """Euler-angle rates [phi', theta', psi'] of state(s) ``x`` (..., 12), eq. (3.19), taken from (3.30)."""
     phi, theta = x[..., State.PHI], x[..., State.THETA]
+    check_not_singular(theta, "euler_rates")
     p, q, r = x[..., State.P], x[..., State.Q], x[..., State.R]
     sf, cf, tt, ct = np.sin(phi), np.cos(phi), np.tan(theta), np.cos(theta)
     return np.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, sf / ct * q + cf / ct * r], axis=-1)
@@ -335,5 +345,7 @@ def linearize(x, u, params: QuadParams = QuadParams()) -> tuple[np.ndarray, np.n
     us = ca.SX.sym("u", N_INPUTS)
     F = casadi_dynamics(params)(xs, us)
     jac = ca.Function("jac_F", [xs, us], [ca.jacobian(F, xs), ca.jacobian(F, us)])
-    A, B = jac(finite_array("x", x, (N_STATES,)), finite_array("u", u, (N_INPUTS,)))
+    x = finite_array("x", x, (N_STATES,))
+    check_not_singular(x[State.THETA], "linearize")
+    A, B = jac(x, finite_array("u", u, (N_INPUTS,)))
     return np.asarray(A), np.asarray(B)

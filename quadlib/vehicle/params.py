@@ -10,7 +10,20 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from quadlib.core.validate import non_negative, positive
+from quadlib.core.validate import in_range, instance_of, non_negative, positive
+
+#: Ranges a QuadParams field must lie in: (low, high, unit).  Wide enough for any multirotor from a 1 g
+#: micro-drone to a 1 t cargo vehicle; outside them a value is a typing error, not a vehicle.
+PLAUSIBLE_RANGES = {
+    "g": (0.1, 100.0, "m/s^2"),
+    "m": (1e-3, 1e3, "kg"),
+    "Ix": (1e-8, 1e3, "kg m^2"),
+    "Iy": (1e-8, 1e3, "kg m^2"),
+    "Iz": (1e-8, 1e3, "kg m^2"),
+    "arm_length": (1e-3, 10.0, "m"),
+    "k_thrust": (1e-12, 1.0, "N s^2"),
+    "k_torque": (1e-14, 1.0, "N m s^2"),
+}
 
 
 @dataclass(frozen=True)
@@ -38,7 +51,15 @@ class QuadParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            positive(f"QuadParams.{f.name}", getattr(self, f.name))
+            low, high, unit = PLAUSIBLE_RANGES[f.name]
+            in_range(f"QuadParams.{f.name}", getattr(self, f.name), low, high, unit)
+        # principal moments of inertia of a rigid body obey the triangle inequality
+        moments = {"Ix": self.Ix, "Iy": self.Iy, "Iz": self.Iz}
+        for name, value in moments.items():
+            others = sum(v for k, v in moments.items() if k != name)
+            if value > others * (1.0 + 1e-12):
+                raise ValueError(f"QuadParams.{name} = {value} exceeds the sum of the other two principal moments "
+                                 f"({others}): no rigid body has these inertias (triangle inequality)")
 
     @property
     def hover_thrust(self) -> float:
@@ -84,3 +105,18 @@ class InputLimits:
     def u_max(self) -> np.ndarray:
         """Upper input bounds [T, M_phi, M_theta, M_psi] (4.61)."""
         return np.array([self.thrust_max, self.moment_max, self.moment_max, self.moment_max])
+
+
+def check_hover_feasible(params: QuadParams, limits: InputLimits, where: str) -> None:
+    """Raise ``ValueError`` unless ``limits`` admit the hover thrust m g of ``params``.
+
+    A vehicle whose weight exceeds its thrust limit cannot fly; simulating it would only show it falling.
+    ``where`` names the object that brings the two together (e.g. ``'CascadePD'``).
+    """
+    instance_of(f"{where}.params", params, QuadParams)
+    instance_of(f"{where}.limits", limits, InputLimits)
+    if not limits.thrust_min <= params.hover_thrust < limits.thrust_max:
+        raise ValueError(
+            f"{where}: the hover thrust m g = {params.m:g} kg x {params.g:g} m/s^2 = {params.hover_thrust:.4g} N "
+            f"must lie in [InputLimits.thrust_min, InputLimits.thrust_max) = [{limits.thrust_min:g}, "
+            f"{limits.thrust_max:g}) N, or the vehicle cannot hover")

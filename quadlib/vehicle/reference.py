@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from quadlib.core.validate import finite_scalar, positive
+from quadlib.core.validate import finite_scalar, in_range, instance_of, positive
 from quadlib.vehicle.model import N_STATES, State
 from quadlib.vehicle.params import QuadParams
 
@@ -58,13 +58,19 @@ class ConstantYaw:
     value: float = 0.0
 
     def __post_init__(self) -> None:
-        finite_scalar("ConstantYaw.value", self.value)
+        in_range("ConstantYaw.value", self.value, -np.pi, np.pi, "rad (wrap it with quadlib.vehicle.model.wrap_to_pi)")
 
     def __call__(self, t) -> np.ndarray:
         return np.full(np.shape(t), float(self.value))
 
     def switch_times(self, t_final: float) -> np.ndarray:
         return np.zeros(0)
+
+
+#: Bounds of the helix parameters: a 10 km radius, a turn in 0.6 s, 50 m/s vertical speed.
+HELIX_MAX_RADIUS = 1.0e4
+HELIX_MAX_OMEGA = 10.0
+HELIX_MAX_CLIMB_RATE = 50.0
 
 
 @dataclass(frozen=True)
@@ -87,9 +93,12 @@ class Helix:
     params: QuadParams = field(default_factory=QuadParams)
 
     def __post_init__(self) -> None:
-        finite_scalar("Helix.radius", self.radius)
-        finite_scalar("Helix.omega", self.omega)
-        finite_scalar("Helix.climb_rate", self.climb_rate)
+        # bounded by what a quadrotor can fly, so that no state of the reference overflows
+        in_range("Helix.radius", self.radius, -HELIX_MAX_RADIUS, HELIX_MAX_RADIUS, "m")
+        in_range("Helix.omega", self.omega, -HELIX_MAX_OMEGA, HELIX_MAX_OMEGA, "rad/s")
+        in_range("Helix.climb_rate", self.climb_rate, -HELIX_MAX_CLIMB_RATE, HELIX_MAX_CLIMB_RATE, "m/s")
+        instance_of("Helix.yaw", self.yaw, (YawSquareWave, ConstantYaw))
+        instance_of("Helix.params", self.params, QuadParams)
 
     # analytic derivatives of the position --------------------------------------------------------
     def position(self, t) -> np.ndarray:
