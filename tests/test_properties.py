@@ -131,3 +131,20 @@ def test_formation_error_model_matches_finite_difference(pl, pf, vl, vf, yaw, ra
     vfx, vfy, psidot_f = leader_motion(xf)
     A, B = error_model(e_of(0.0), lam_d, np.array([vlx, vly]), psidot_l, 0.0)
     assert np.allclose(A + B @ np.array([vfx, vfy, psidot_f]), fd, atol=1e-5)
+
+
+@settings(max_examples=150, deadline=None)
+@given(e=st.lists(st.floats(-1.5, 1.5), min_size=4, max_size=4), offset=st.lists(st.floats(-4, 4), min_size=3, max_size=3),
+       rate=st.lists(st.floats(-2, 2), min_size=3, max_size=3), vl=st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+       psidot=st.floats(-0.5, 0.5), yaw=st.floats(-1.5, 1.5), K=st.lists(st.floats(0.1, 3), min_size=4, max_size=4))
+def test_lyapunov_controller_makes_vdot_negative_in_3d(e, offset, rate, vl, psidot, yaw, K):
+    """3D offsets with the vertical channel and a time-varying offset (its rate fed forward): with v = v_ref of
+    (5.25), de/dt = A + B v_ref = -K e, so dV/dt = -e^T K e < 0 (5.29) still holds (our extension)."""
+    from quadlib.formation.geometry import error_model, formation_velocity
+    e, K = np.array(e), np.array(K)
+    v = formation_velocity(e, np.array(offset), np.array(vl), psidot, K, yaw, np.array(rate))
+    A, B = error_model(e, np.array(offset), np.array(vl), psidot, yaw, np.array(rate))
+    edot = A + B @ v
+    assert np.allclose(edot, -K * e, atol=1e-9)
+    if np.linalg.norm(e) > 1e-6:  # (below that e^T K e underflows)
+        assert e @ edot < 0

@@ -380,7 +380,7 @@ class FormationGeometry:
             off = np.asarray(off, dtype=float)
             sep = 1e-6 if self.min_separation is None else non_negative("FormationGeometry.min_separation",
                                                                           self.min_separation)
-            check_separation("FormationGeometry.offsets", off, max(sep, 1e-12))
+            check_separation("offsets", off, max(sep, 1e-12), where="FormationGeometry.")
         n = off.shape[0]
         if self.yaw_offsets is None:
             yaw = np.zeros(n)

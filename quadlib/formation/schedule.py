@@ -194,9 +194,9 @@ class ShapeSchedule:
         d = np.where(first, 1.0, durations[k])
         tau = np.where(first, 1.0, (t - starts[k]) / d)
         s, ds, dds = smootherstep(tau)
-        prev = self.phase_offsets[np.maximum(k - 1, 0)]
-        delta = self.phase_offsets[k] - prev
-        offsets = prev + s[..., None, None] * delta
+        prev, target = self.phase_offsets[np.maximum(k - 1, 0)], self.phase_offsets[k]
+        delta = target - prev
+        offsets = (1.0 - s)[..., None, None] * prev + s[..., None, None] * target   # exact at s = 0 and s = 1
         rates = (ds / d)[..., None, None] * delta
         accelerations = (dds / d ** 2)[..., None, None] * delta
         return offsets, rates, accelerations
@@ -237,8 +237,8 @@ class ShapeSchedule:
         leader's included) closer than ``min_separation`` [m]."""
         min_sep = positive("min_separation", min_separation)
         for k, p in enumerate(self.phases):
-            check_separation(f"ShapeSchedule.phases[{k}] shape {p.shape.name!r} (from t = {p.start:g} s): offsets",
-                             self.phase_offsets[k], min_sep)
+            check_separation("offsets", self.phase_offsets[k], min_sep,
+                             where=f"ShapeSchedule.phases[{k}] shape {p.shape.name!r} (from t = {p.start:g} s): ")
         for k, (dist, t, a, b) in enumerate(self.closest_approaches(), start=1):
             if dist < min_sep * (1.0 - RELATIVE_TOLERANCE):
                 who = f"follower {b} and the leader" if a < 0 else f"followers {a} and {b}"

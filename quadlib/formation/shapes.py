@@ -54,11 +54,15 @@ def as_offsets_3d(name: str, offsets) -> np.ndarray:
     return np.pad(off, ((0, 0), (0, OFFSET_DIM - off.shape[1])))
 
 
-def check_separation(name: str, offsets, min_separation: float) -> None:
+def _point(row) -> str:
+    return "(" + ", ".join(f"{float(v):.4g}" for v in row) + ")"
+
+
+def check_separation(field: str, offsets, min_separation: float, where: str = "") -> None:
     """Raise ``ValueError`` if two desired positions of ``offsets`` (n, 2|3) [m] are closer than
     ``min_separation`` [m] (less :data:`RELATIVE_TOLERANCE`); the leader's spot (0, 0, 0) counts as one of them.
 
-    The message names ``name``, the two agents, their offsets and their distance.
+    The message starts with ``where`` + ``field`` and names the two agents, their offsets and their distance.
     """
     off = np.asarray(offsets, float)
     pos = np.pad(off, ((0, 0), (0, OFFSET_DIM - off.shape[1])))
@@ -66,8 +70,8 @@ def check_separation(name: str, offsets, min_separation: float) -> None:
     limit = min_separation * (1.0 - RELATIVE_TOLERANCE)
     i = int(np.argmin(to_leader))
     if to_leader[i] < limit:
-        raise ValueError(f"{name}[{i}] = {tuple(off[i])} puts follower {i} {to_leader[i]:.3g} m from the leader's "
-                         f"spot (0, 0, 0), closer than min_separation = {min_separation:g} m")
+        raise ValueError(f"{where}{field}[{i}] = {_point(off[i])} puts follower {i} {to_leader[i]:.3g} m from the "
+                         f"leader's spot (0, 0, 0), closer than min_separation = {min_separation:g} m")
     if len(pos) < 2:
         return
     d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
@@ -75,8 +79,8 @@ def check_separation(name: str, offsets, min_separation: float) -> None:
     j, i = np.unravel_index(int(np.argmin(d)), d.shape)
     if d[j, i] < limit:
         same = " (the same point)" if d[j, i] < 1e-12 else ""
-        raise ValueError(f"{name}[{j}] = {tuple(off[j])} and {name}[{i}] = {tuple(off[i])} put followers {j} and {i} "
-                         f"{d[j, i]:.3g} m apart{same}, closer than min_separation = {min_separation:g} m")
+        raise ValueError(f"{where}{field}[{j}] = {_point(off[j])} and {field}[{i}] = {_point(off[i])} put followers "
+                         f"{j} and {i} {d[j, i]:.3g} m apart{same}, closer than min_separation = {min_separation:g} m")
 
 
 def closest_distance(offsets) -> float:
