@@ -485,6 +485,7 @@ def test_geometry_rejects_bad_3d_input(kwargs, match):
     (lambda: error_model(np.zeros(4), [1.0, 0, 0], [0, 0], 0.0), r"v_leader_body must end in 3 entries"),
     (lambda: formation_error(np.zeros(12), np.zeros(12), [1.0]), r"offset must end in 2 \(x, y\) or 3"),
     (lambda: relative_position(np.zeros(12), np.zeros(12), dim=4), r"dim must be 2 \(x, y\) or 3"),
+    (lambda: leader_velocity(np.zeros(12), dim=1), r"dim must be 2 \(x, y\) or 3 \(x, y, z\), got 1"),
 ])
 def test_3d_functions_reject_mismatched_shapes(call, match):
     with pytest.raises(ValueError, match=match):

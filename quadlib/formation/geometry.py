@@ -160,6 +160,8 @@ def leader_motion(x_leader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def leader_velocity(x_leader, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """The leader's velocity as the error model takes it: ``(v_L, psi_L')`` with v_L = [v_Lx, v_Ly] (5.4)-(5.5)
     for ``dim = 2`` or [v_Lx, v_Ly, zdot_L] for ``dim = 3``, shape (..., dim) [m/s], and psi_L' (...) [rad/s]."""
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 (x, y) or 3 (x, y, z), got {dim!r}")
     v_lx, v_ly, psidot = leader_motion(x_leader)
     rows = [v_lx, v_ly] if dim == 2 else [v_lx, v_ly, np.asarray(x_leader, float)[..., State.ZDOT]]
     return np.stack(rows, axis=-1), psidot
