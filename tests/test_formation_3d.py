@@ -2,6 +2,7 @@
 (quadlib.formation.shapes, quadlib.formation.schedule, the 3D / time-varying paths of quadlib.formation.geometry
 and quadlib.formation.references)."""
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -345,6 +346,10 @@ def test_schedule_transitions_are_continuous_and_end_on_the_shapes():
 
 def test_geometry_follows_the_schedule():
     sched = _schedule()
+    relaxed = replace(sched, min_separation=0.5)          # a validated schedule re-validates as itself
+    assert relaxed.phases == sched.phases and np.array_equal(relaxed.phase_offsets, sched.phase_offsets)
+    with pytest.raises(ValueError, match="closer than min_separation = 1.9 m"):
+        replace(sched, min_separation=1.9)
     g = FormationGeometry(schedule=sched, K_z=2.0)
     assert not g.planar and g.n_errors == 4 and g.n_followers == 4 and g.min_separation == 1.0
     np.testing.assert_array_equal(g.offsets_array, sched.phase_offsets[0])
@@ -434,7 +439,7 @@ def _swap(assignment="index", **kw):
     (lambda: ShapeSchedule(((0, v_shape(3)), (0, line_abreast(3)))), r"increasing time order"),
     (lambda: ShapeSchedule(((0, v_shape(3)), (10, line_abreast(4)))),
      r"phases\[1\] shape 'line_abreast' has 4 followers but phases\[0\] shape 'v' has 3"),
-    (lambda: ShapeSchedule(((0, v_shape(3), 2.0),)), r"phases\[0\].transition must be None"),
+    (lambda: ShapeSchedule(((0, v_shape(3), 2.0),)), r"phases\[0\].transition must be None or 0"),
     (lambda: ShapeSchedule(((0, v_shape(3)), ShapePhase(10, line_abreast(3), 0.0))),
      r"phases\[1\].transition must be > 0, got 0.0"),
     (lambda: ShapeSchedule(((0, v_shape(3)),), transition=-1), r"ShapeSchedule.transition must be > 0"),

@@ -69,7 +69,7 @@ class ShapePhase:
     start : time [s] at which the transition into ``shape`` begins
     shape : the formation shape (a :class:`quadlib.formation.shapes.FormationShape`, or offsets (n, 2|3) [m])
     transition : blend duration D [s] from the previous shape; ``None`` -> the schedule's default.  The first
-        phase has no transition (its shape holds from the beginning) and must leave it ``None``.
+        phase has no transition (its shape holds from the beginning): ``None`` or 0.
     """
 
     start: float
@@ -156,9 +156,9 @@ class ShapeSchedule:
         if not isinstance(shape, FormationShape):
             shape = FormationShape(f"phases[{k}]", shape)
         if k == 0:
-            if transition is not None:
-                raise ValueError(f"ShapeSchedule.phases[0].transition must be None (the first shape holds from "
-                                 f"the start, there is nothing to blend from), got {transition!r}")
+            if transition is not None and transition != 0:
+                raise ValueError(f"ShapeSchedule.phases[0].transition must be None or 0 (the first shape holds "
+                                 f"from the start, there is nothing to blend from), got {transition!r}")
             transition = 0.0
         else:
             transition = default_d if transition is None else positive(
