@@ -51,7 +51,6 @@ STYLE = {
     "axes.spines.top": False,
     "axes.spines.right": False,
     "axes.formatter.limits": (-3, 4),
-    "axes.formatter.use_mathtext": True,
     "mathtext.fontset": "dejavusans",
     "lines.linewidth": 1.2,
     "legend.fontsize": 8,

@@ -132,7 +132,7 @@ def nmpc_explorer(horizon: int = 20, backend: str = "rti", t_final: float = 6.0,
 
     limits = limits or InputLimits()
     controls = {
-        "horizon": widgets.IntSlider(value=horizon, min=5, max=100, step=5, description="N",
+        "horizon": widgets.IntSlider(value=horizon, min=5, max=max(100, horizon), step=5, description="N",
                                      continuous_update=False),
         "backend": widgets.Dropdown(options=available_backends(), value=backend, description="backend"),
         "r_scale": widgets.FloatLogSlider(value=1.0, base=10, min=-2, max=2, step=0.25, description="R scale",
