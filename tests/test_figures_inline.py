@@ -7,13 +7,16 @@ import base64
 import os
 import re
 
+import shutil
+
 import pytest
 
-from quadlib.core.paths import NOTEBOOKS_DIR
+from quadlib.core.paths import NOTEBOOKS_DIR, REPO_ROOT
 from quadlib.reproduction.pipeline import NOTEBOOKS
 
-#: 01: one figure; 03: four thesis figures, two unsaved figures and the interactive explorer.
-CHECKED = ("01_quadrotor_model", "03_nmpc")
+#: 03: four thesis figures, two unsaved figures and the NMPC explorer; 05: 24 figures (once "More than 20
+#: figures have been opened"), the animation and the formation explorer.
+CHECKED = ("03_nmpc", "05_formation")
 SPECS = {spec.name: spec for spec in NOTEBOOKS}
 
 
@@ -31,7 +34,9 @@ def executed(tmp_path_factory):
         runs = {}
         for name in CHECKED:
             target = root / name / f"{name}.ipynb"  # one output root per notebook: its figures/ are its own
-            target.parent.mkdir()
+            (target.parent / "results").mkdir(parents=True)
+            # 05 reads the leader's gains that notebook 02's GA wrote; the committed table stands in for it
+            shutil.copy(REPO_ROOT / "results" / "table_4_3_leader_pd.json", target.parent / "results")
             papermill.execute_notebook(str(NOTEBOOKS_DIR / f"{name}.ipynb"), str(target),
                                        parameters={"QUICK": True, "OUTPUT_ROOT": str(target.parent)},
                                        kernel_name="python3",

@@ -65,7 +65,9 @@ def test_a_control_change_reruns_and_redraws(fake_kernel):
     explorer.show()
     (widget,), _, _ = fake_kernel[0]
     (data,), display_id, kwargs = fake_kernel[1]
-    assert widget is not None and display_id is True
+    assert display_id is True
+    assert widget._repr_mimebundle_()["text/plain"] == ("[interactive figure: interactive in JupyterLab; the figure "
+                                                        "shows the initial settings]")  # a static report's text
     assert base64.b64decode(data["image/png"]) == explorer.png
     first = explorer.png
     explorer.controls["slope"].value = 3.0  # what a user's drag does: the observer reruns

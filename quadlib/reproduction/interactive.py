@@ -29,6 +29,18 @@ from quadlib.reproduction.plotting import (TIME_LABEL, draw_formation_plane, dra
 log = logging.getLogger(__name__)
 
 
+class ControlPanel(widgets.VBox):
+    """The explorer's controls and status line; its text form (what a static report shows in place of the
+    widgets; ipywidgets cuts it at 110 characters) says what they are."""
+
+    def __init__(self, children, text: str):
+        super().__init__(children)
+        self._text = text
+
+    def __repr__(self) -> str:
+        return self._text
+
+
 class Explorer:
     """Controls -> ``simulate(values)`` -> ``draw(result, values)`` -> the displayed image.
 
@@ -106,10 +118,11 @@ class Explorer:
             self.update()
 
     @property
-    def widget(self):
+    def widget(self) -> ControlPanel:
         """The controls and the status line (the figure is a separate output, see :meth:`show`)."""
-        return widgets.VBox([widgets.HBox(list(self.controls.values()), layout=widgets.Layout(flex_flow="row wrap")),
-                             self.status])
+        text = f"[{self.label}: interactive in JupyterLab; the figure shows the initial settings]"
+        row = widgets.HBox(list(self.controls.values()), layout=widgets.Layout(flex_flow="row wrap"))
+        return ControlPanel([row, self.status], text)
 
     def show(self) -> None:
         """Display the controls and the current figure (outside a kernel: nothing)."""
