@@ -203,8 +203,8 @@ def formation_explorer(horizon: int = 20, backend: str = "rti", t_final: float =
     def simulate(v):
         controls["reference"].disabled = v["controller"] != "nmpc"  # the PD followers have no reference horizon
         extra = {"nmpc": NMPCSettings(horizon=horizon, backend=backend)} if v["controller"] == "nmpc" else {}
-        scenario = FormationScenario.thesis(controller=v["controller"], t_final=t_final, follower_reference=v["reference"],
-                                            **gains, **extra)
+        scenario = FormationScenario.thesis(controller=v["controller"], t_final=t_final,
+                                            follower_reference=v["reference"], **gains, **extra)
         geometry = FormationGeometry(offsets=((v["f1_x"], v["f1_y"]), (v["f2_x"], v["f2_y"])))
         return run_formation(replace(scenario, geometry=geometry))
 

@@ -20,7 +20,7 @@ from matplotlib.ticker import MaxNLocator
 from quadlib.reproduction.figure_output import (  # noqa: F401 (re-exported: the notebooks' one import)
     TIME_LABEL, FigureFiles, figure_name, input_label, is_noisy, save_figure, show, show_and_save, state_label,
     use_style)
-from quadlib.vehicle.model import STATE_UNITS, State
+from quadlib.vehicle.model import INPUT_UNITS, STATE_UNITS, State
 
 OUTPUT_STATES = (State.X, State.Y, State.Z, State.PSI)
 TRUE_STYLE = {"color": "C0", "lw": 1.2, "zorder": 3, "label": "true"}
@@ -137,7 +137,6 @@ def _saturation(ax, values, bounds, unit: str) -> None:
 
 def draw_inputs(axes, result, limits=None) -> None:
     """Inputs T, M_phi, M_theta, M_psi on four axes, scaled to the data, with the saturations of ``limits``."""
-    from quadlib.vehicle.model import INPUT_UNITS
     t = result.t[:-1]
     for i, ax in enumerate(axes):
         ax.step(t, result.u[:, i], where="post", color="C0", lw=1.0, label="input", zorder=3)
@@ -337,7 +336,8 @@ def plot_formation_top_view(fr, title: str | None = None, snapshots: int = 4):
     draw_formation_plane(earth, fr, "xy", snapshots)
     earth.set_title("(a) earth frame", loc="left")
     lam_d = np.asarray(fr.meta["offsets"], float)
-    body.plot([lam_d[0, 0], 0.0, lam_d[-1, 0]], [lam_d[0, 1], 0.0, lam_d[-1, 1]], **LINK_STYLE)
+    for f in range(lam_d.shape[0]):  # the desired formation: a link from the leader to each offset
+        body.plot([0.0, lam_d[f, 0]], [0.0, lam_d[f, 1]], **LINK_STYLE)
     body.scatter([0.0], [0.0], s=40, color="C0", edgecolors="k", linewidths=0.5, zorder=5)
     body.annotate("", xy=(0.6, 0.0), xytext=(0.0, 0.0), arrowprops={"arrowstyle": "->", "color": "C0", "lw": 1.2})
     for f in range(fr.n_agents - 1):
