@@ -29,7 +29,6 @@ import os
 import platform
 import resource
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -38,9 +37,11 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc import BACKENDS, NMPC, NMPCController, NMPCSettings, jit_cache_dir
+from quadlib.core.io import atomic_write_text
 from quadlib.core.validate import positive, positive_int
 from quadlib.simulation.closed_loop import Result, run_closed_loop
-from quadlib.vehicle.model import N_STATES, State
+from quadlib.simulation.scenarios import chapter4_x0
+from quadlib.vehicle.model import State
 from quadlib.vehicle.reference import chapter4_reference
 
 #: Control period of the NMPC benchmarks [s] (Table 4.4).
@@ -59,13 +60,6 @@ TARGETS = {"fatrop_speedup": 3.0, "rti_speedup": 10.0, "rti_speedup_stretch": 20
            "exact_speedup": 7.0, "first_control_diff": 1e-5, "formation_rtf": 5.0, "formation_rtf_stretch": 10.0}
 
 
-def _x0() -> np.ndarray:
-    """Section-4.5 initial condition: x = y = 0.3 m, everything else 0."""
-    x = np.zeros(N_STATES)
-    x[State.X] = x[State.Y] = 0.3
-    return x
-
-
 def _settings(spec: str, horizon: int, **kw) -> NMPCSettings:
     """Settings of a variant ``'backend'`` or ``'backend:rti_qp_solver'`` at the benchmark's dt."""
     backend, _, qp = spec.partition(":")
@@ -80,7 +74,7 @@ def _settings(spec: str, horizon: int, **kw) -> NMPCSettings:
 def _run(settings: NMPCSettings, steps: int) -> tuple[Result, NMPC]:
     reference = chapter4_reference()
     nmpc = NMPC(settings)
-    result = run_closed_loop(NMPCController(nmpc, reference), reference, _x0(), steps * settings.dt, settings.dt)
+    result = run_closed_loop(NMPCController(nmpc, reference), reference, chapter4_x0(), steps * settings.dt, settings.dt)
     return result, nmpc
 
 
@@ -252,7 +246,6 @@ def benchmark_ga(population: int = 15, t_final: float = 10.0, seed: int = 0) -> 
 
 
 def _ga_speed(gains: np.ndarray, config) -> dict:
-    from quadlib.simulation.scenarios import chapter4_x0
     from quadlib.tuning.ga import DIVERGED_COST, total_cost
 
     reference, x0 = chapter4_reference(), chapter4_x0()
@@ -319,7 +312,7 @@ def benchmark_long_run(t_final: float = 600.0, seed: int = 0) -> dict:
 
 def _scenario(steps: int, horizon: int) -> dict:
     return {"reference": "chapter-4 helix, square yaw (quadlib.vehicle.reference.chapter4_reference)",
-            "x0": _x0().tolist(), "dt_s": BENCH_DT, "steps": steps, "horizon": horizon,
+            "x0": chapter4_x0().tolist(), "dt_s": BENCH_DT, "steps": steps, "horizon": horizon,
             "weights": "Table 4.4 (Q = diag(1,...,1,0), R = I)", "casadi": ca.__version__,
             "cpu_count": os.cpu_count(), "timing": "wall clock of NMPC.solve per control period, first excluded"}
 
@@ -431,20 +424,8 @@ def _print_tables(res: dict) -> None:
 
 
 def write_json_atomic(obj: dict, path: Path) -> Path:
-    """Write ``obj`` as JSON to ``path`` atomically (temporary file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=False, allow_nan=True)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)                          # mkstemp creates 0600; a results file is world-readable
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ``obj`` as JSON to ``path`` with the package's atomic writer (:func:`quadlib.core.io.atomic_write_text`)."""
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=True) + "\n")
 
 
 def main(quick: bool = False, output: Path | None = None) -> int:

@@ -12,6 +12,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from quadlib.core.io import atomic_write
 from quadlib.vehicle.model import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS, State
 
 STYLE = {
@@ -43,12 +44,8 @@ def figure_name(number: str) -> str:
 
 def save_figure(fig, number: str, figures_dir: str | Path) -> Path:
     """Save ``fig`` as ``figures_dir/fig_<number>.png`` with no metadata (byte-identical reruns)."""
-    path = Path(figures_dir) / figure_name(number)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, format="png", metadata={"Software": None}, bbox_inches="tight")
-    tmp.replace(path)
-    return path
+    return atomic_write(Path(figures_dir) / figure_name(number),
+                        lambda fh: fig.savefig(fh, format="png", metadata={"Software": None}, bbox_inches="tight"))
 
 
 def _feedback_label(result) -> str:
