@@ -20,6 +20,7 @@ from quadlib.estimation.ekf import (
 from quadlib.estimation.noise import Z_PSI, NoiseModel
 from quadlib.reproduction.metrics import fraction_within_3sigma
 from quadlib.simulation.closed_loop import run_closed_loop
+from quadlib.simulation.scenarios import chapter4_x0
 from quadlib.vehicle.model import (
     MEASURED_STATES,
     N_STATES,
@@ -58,12 +59,6 @@ def central_difference(fun, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
         dx[j] = h
         J[:, j] = (fun(x + dx) - fun(x - dx)) / (2 * h)
     return J
-
-
-def chapter4_x0() -> np.ndarray:
-    x0 = np.zeros(N_STATES)
-    x0[State.X] = x0[State.Y] = 0.3
-    return x0
 
 
 def pd_run(t_final: float, ekf: EKF, noise: NoiseModel, seed: int):

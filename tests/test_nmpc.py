@@ -21,6 +21,7 @@ from quadlib.control.nmpc import (
 )
 from quadlib.control.pd import CascadePD, PDGains
 from quadlib.simulation.closed_loop import run_closed_loop
+from quadlib.simulation.scenarios import chapter4_x0 as x0_chapter4
 from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input, plant_step
 from quadlib.vehicle.params import InputLimits, QuadParams
 from quadlib.vehicle.reference import chapter4_reference
@@ -30,13 +31,6 @@ N_SHORT = 20
 LIM = InputLimits()
 POSITION = [State.X, State.Y, State.Z]
 TILT = [State.PHI, State.THETA]
-
-
-def x0_chapter4() -> np.ndarray:
-    """Initial condition of section 4.5: x = y = 0.3 m, everything else 0."""
-    x = np.zeros(N_STATES)
-    x[State.X] = x[State.Y] = 0.3
-    return x
 
 
 def ref_horizon(reference, t: float, N: int) -> np.ndarray:
