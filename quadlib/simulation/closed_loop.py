@@ -18,16 +18,15 @@ command: it does not know about the fault).
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from quadlib.core.validate import finite_array, positive, positive_int
 from quadlib.simulation.faults import FaultSchedule
+from quadlib.simulation.persistence import SavedArrays
 from quadlib.vehicle.model import N_INPUTS, N_STATES, plant_step, plant_substeps
 from quadlib.vehicle.params import QuadParams
 
@@ -38,7 +37,7 @@ class Controller(Protocol):
 
 
 @dataclass
-class Result:
+class Result(SavedArrays):
     """Everything a closed-loop run produced; saved and reloaded without re-simulating.
 
     Shapes (``K`` control periods, optional batch ``B``): ``t`` (K+1,), ``x`` (K+1, [B,] 12) true state,
@@ -48,8 +47,11 @@ class Result:
     (e.g. NMPC solve times), ``signals`` per-step controller internals (e.g. PD errors), ``counters``
     event counts (controller, estimator and the ``fault_*`` counters of :mod:`quadlib.simulation.faults`), ``meta`` a
     JSON-able description of the run, ``fault_flags`` per fault kind of the run's schedule a boolean (K+1,)
-    array, True at the samples where that fault is active.
+    array, True at the samples where that fault is active.  ``save``/``load``: one ``.npz``
+    (:mod:`quadlib.simulation.persistence`).
     """
+
+    ARRAY_DICTS = {"info": "info__", "signals": "signals__", "fault_flags": "fault__"}
 
     t: np.ndarray
     x: np.ndarray
@@ -76,36 +78,6 @@ class Result:
     def x_feedback(self) -> np.ndarray:
         """The state the controller saw: the estimate if there was one, else the truth."""
         return self.x if self.x_hat is None else self.x_hat
-
-    def save(self, path: str | Path) -> Path:
-        """Write the result to one ``.npz`` file (atomically: temporary file, then rename)."""
-        path = Path(path)
-        arrays: dict[str, np.ndarray] = {"t": self.t, "x": self.x, "u": self.u, "x_ref": self.x_ref}
-        for name in ("x_hat", "P_diag", "z"):
-            if getattr(self, name) is not None:
-                arrays[name] = getattr(self, name)
-        arrays.update({f"info__{k}": v for k, v in self.info.items()})
-        arrays.update({f"signals__{k}": v for k, v in self.signals.items()})
-        arrays.update({f"fault__{k}": v for k, v in self.fault_flags.items()})
-        arrays["_json"] = np.array(json.dumps({"counters": self.counters, "meta": self.meta}, sort_keys=True))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(path)
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> "Result":
-        with np.load(Path(path), allow_pickle=False) as data:
-            extra = json.loads(str(data["_json"]))
-            kw = {k: data[k] for k in ("t", "x", "u", "x_ref")}
-            for name in ("x_hat", "P_diag", "z"):
-                kw[name] = data[name] if name in data else None
-            info = {k[6:]: data[k] for k in data.files if k.startswith("info__")}
-            signals = {k[9:]: data[k] for k in data.files if k.startswith("signals__")}
-            fault_flags = {k[7:]: data[k] for k in data.files if k.startswith("fault__")}
-        return cls(**kw, info=info, signals=signals, counters=extra["counters"], meta=extra["meta"],
-                   fault_flags=fault_flags)
 
 
 def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: float,

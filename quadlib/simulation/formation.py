@@ -39,12 +39,8 @@ formation reference, positions by (5.64) and velocities by (5.25)).
 """
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -56,6 +52,7 @@ from quadlib.formation.geometry import FormationGeometry, desired_position, form
 from quadlib.formation.references import follower_reference_horizon, naive_leader_prediction
 from quadlib.simulation.closed_loop import Result
 from quadlib.simulation.faults import FaultSchedule
+from quadlib.simulation.persistence import SavedArrays
 from quadlib.vehicle.model import MEASURED_STATES, N_INPUTS, N_STATES, State, plant_step, plant_substeps
 from quadlib.vehicle.params import InputLimits, QuadParams
 from quadlib.vehicle.reference import chapter5_leader_reference
@@ -346,14 +343,8 @@ def _jsonable(v):
 
 # --- result ------------------------------------------------------------------------------------------------
 
-#: Array fields of :class:`FormationResult` that are always present, then the optional ones.
-_REQUIRED = ("t", "x", "u", "x_ref", "v_ref", "formation_error", "relative_position", "distances",
-             "solve_time", "solve_iterations", "solve_cost", "solve_success")
-_OPTIONAL = ("x_hat", "P_diag", "z", "formation_error_est", "predictions", "reference_horizons", "u_command")
-
-
 @dataclass
-class FormationResult:
+class FormationResult(SavedArrays):
     """Everything a formation run produced; ``n`` agents (leader first), ``n_f = n - 1`` followers.
 
     Arrays (``K`` control periods)
@@ -381,8 +372,10 @@ class FormationResult:
         agent i at t_k (:mod:`quadlib.simulation.faults`)
 
     counters : per agent name, event counts (EKF, NMPC statuses, the ``fault_*`` counters);  meta : the
-    scenario description (JSON)
+    scenario description (JSON).  ``save``/``load``: ONE ``.npz`` file (:mod:`quadlib.simulation.persistence`).
     """
+
+    ARRAY_DICTS = {"fault_flags": "fault__"}
 
     t: np.ndarray
     x: np.ndarray
@@ -465,35 +458,6 @@ class FormationResult:
                       P_diag=pick(self.P_diag), z=pick(self.z), info=info,
                       counters=dict(self.counters.get(self.agent_names[i], {})), meta=meta,
                       fault_flags={k: v[:, i] for k, v in self.fault_flags.items()})
-
-    # --- persistence ----------------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        """Write the whole result to ONE ``.npz`` file, atomically (temporary file in the folder, then rename)."""
-        path = Path(path)
-        arrays = {name: getattr(self, name) for name in _REQUIRED}
-        arrays.update({name: getattr(self, name) for name in _OPTIONAL if getattr(self, name) is not None})
-        arrays.update({f"fault__{k}": v for k, v in self.fault_flags.items()})
-        arrays["_json"] = np.array(json.dumps({"counters": self.counters, "meta": self.meta}, sort_keys=True))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> "FormationResult":
-        """Read a result written by :meth:`save` (no pickles)."""
-        with np.load(Path(path), allow_pickle=False) as data:
-            extra = json.loads(str(data["_json"]))
-            kw = {name: data[name] for name in _REQUIRED}
-            kw.update({name: (data[name] if name in data.files else None) for name in _OPTIONAL})
-            fault_flags = {k[7:]: data[k] for k in data.files if k.startswith("fault__")}
-        return cls(**kw, counters=extra["counters"], meta=extra["meta"], fault_flags=fault_flags)
 
 
 # --- the engine ------------------------------------------------------------------------------------------
