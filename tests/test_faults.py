@@ -8,7 +8,7 @@ reference for exactly those steps and the formation still converges).
 """
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -23,6 +23,7 @@ from quadlib.reproduction.plotting import mark_faults, plot_tracking
 from quadlib.simulation.closed_loop import Result, run_closed_loop
 from quadlib.simulation.faults import (
     FAULT_COUNTERS,
+    Fault,
     FaultSchedule,
     MeasurementDropout,
     PredictionLoss,
@@ -338,3 +339,49 @@ def test_mark_faults_shades_every_axes(clean):
     with pytest.raises(ValueError, match="target must be an Axes"):
         mark_faults([1, 2], r.t, r.fault_active)
     plt.close(fig)
+
+
+# --- extending ----------------------------------------------------------------------------------------------
+
+@pytest.fixture
+def yaw_bias_fault():
+    """A fault written as ONE class, outside quadlib: a constant bias on the yaw moment."""
+    @dataclass(frozen=True)
+    class YawMomentBias(Fault):
+        acts_on = "input"
+        kinds = ("yaw_bias",)
+        counters = ("fault_yaw_bias_steps",)
+
+        start: float
+        bias: float = 0.05
+        duration: float | None = None
+        agent: str | None = None
+
+        @classmethod
+        def inject(cls, faults, dt, n_samples):
+            masks = [(f.mask(dt, n_samples), f.bias) for f in faults]
+
+            def effect(k, u, counters):
+                for mask, bias in masks:
+                    if mask[k]:
+                        u[..., Input.M_PSI] += bias
+                        counters["fault_yaw_bias_steps"] += 1
+                return u
+            return effect
+
+    yield YawMomentBias
+    Fault._registry.remove(YawMomentBias)
+
+
+def test_a_new_fault_is_one_class(yaw_bias_fault):
+    assert yaw_bias_fault in Fault.registered()
+    r = pd_ekf_run(yaw_bias_fault(start=1.0, duration=0.5))
+    assert r.counters["fault_yaw_bias_steps"] == 50 and r.fault_flags["yaw_bias"].sum() == 50
+    assert all(r.counters[k] == 0 for k in FAULT_COUNTERS)          # every counter reported, zeros included
+    cmd = r.info["u_command"]
+    np.testing.assert_array_equal(r.u[100:150, Input.M_PSI], cmd[100:150, Input.M_PSI] + 0.05)
+    sc = FormationScenario.thesis("pd", t_final=1.0, faults=(yaw_bias_fault(0.5, agent="F2"),))
+    f = run_formation(sc)
+    assert [f.counters[a]["fault_yaw_bias_steps"] for a in ("L", "F1", "F2")] == [0, 0, 50]
+    with pytest.raises(TypeError, match="acts_on must be one of"):
+        type("Nowhere", (Fault,), {"acts_on": "radio"})

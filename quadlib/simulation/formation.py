@@ -612,7 +612,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
                                                K[j], yaw_offsets[j])
                 u[i] = ctrl(x_fb[i], h.v_body[0], h.states[0, State.Z], h.states[0, State.ZDOT])   # (5.30)-(5.41)
             else:
-                use_prediction = sc.follower_reference == "prediction" and not injectors[i].prediction_lost(k)
+                use_prediction = sc.follower_reference == "prediction" and injectors[i].receive(k, leader_prediction) is not None
                 pred = (leader_prediction[:horizons[i] + 1] if use_prediction
                         else naive_leader_prediction(x_fb[0], horizons[i]))       # (5.60) or naive
                 h = follower_reference_horizon(pred, x_fb[i], offsets[j], dt, K[j], yaw_offsets[j])  # (5.61)-(5.64)
