@@ -5,7 +5,8 @@ input over the control period).  The thesis integrates with one explicit Euler s
 controller's and the filter's *prediction models*, where the thesis uses it, and integrate the *plant*
 accurately so that the simulated truth is not itself a discretisation artefact.
 
-Per control period ``k`` (time ``t_k = k dt``):
+The run is a fleet of one :class:`quadlib.simulation.agent.Agent`; per control period ``k`` (time ``t_k = k dt``),
+the agent's step (:mod:`quadlib.simulation.agent`):
 
 1. with an estimator: measure ``z_k = h_mes(x_k) + v_k`` and fuse it (``estimator.update``);
 2. the controller sees the estimate (or the true state) and returns ``u_k``;
@@ -20,20 +21,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from quadlib.core.validate import finite_array, positive, positive_int
+from quadlib.simulation.agent import Agent, Controller, Fleet, Trace, check_memory
 from quadlib.simulation.faults import FaultSchedule
 from quadlib.simulation.persistence import SavedArrays
-from quadlib.vehicle.model import N_INPUTS, N_STATES, plant_step, plant_substeps
-from quadlib.vehicle.params import QuadParams
+from quadlib.vehicle.model import N_STATES, plant_substeps
+from quadlib.vehicle.params import InputLimits, QuadParams
 
-
-class Controller(Protocol):
-    def reset(self) -> None: ...
-    def __call__(self, t: float, x: np.ndarray) -> np.ndarray: ...
+__all__ = ["Controller", "Result", "run_closed_loop"]
 
 
 @dataclass
@@ -83,13 +82,14 @@ class Result(SavedArrays):
 def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: float,
                     params: QuadParams = QuadParams(), substeps: int | None = None, estimator=None, noise=None,
                     rng: np.random.Generator | None = None, record_signals: bool = False,
-                    meta: dict | None = None, faults=None) -> Result:
+                    meta: dict | None = None, faults=None, limits: InputLimits = InputLimits()) -> Result:
     """Simulate ``controller`` on the plant from ``x0`` for ``t_final`` seconds with control period ``dt``.
 
     Parameters
     ----------
-    controller : callable ``(t, x_feedback) -> u``; may expose ``last_info`` (dict of per-step scalars or
-        arrays, recorded into ``Result.info``) and ``signals`` (recorded when ``record_signals``)
+    controller : :class:`quadlib.simulation.agent.Controller`, ``(t, x_feedback) -> u``; may expose
+        ``last_info`` (dict of per-step scalars or arrays, recorded into ``Result.info``) and ``signals``
+        (recorded when ``record_signals``)
     reference : object with ``states(t)``; recorded on the sample grid
     x0 : initial true state (12,) or batch (B, 12)
     estimator : optional filter with ``x``, ``P``, ``predict(u)``, ``update(z)`` (needs ``noise``)
@@ -98,84 +98,52 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     faults : optional :class:`quadlib.simulation.faults.FaultSchedule` (or iterable of faults, all with ``agent=None``);
         measurement faults need ``estimator`` and ``noise``.  The flags go to ``Result.fault_flags``, the
         counts to ``Result.counters`` (all ``fault_*`` counters, zeros included, whenever ``faults`` is non-empty)
+    limits : the actuators' range; fault values outside it (a stuck thrust of 1e6 N) are rejected
+
+    A run whose recorded arrays would not fit in memory (:data:`quadlib.simulation.agent.MEMORY_FRACTION`) raises
+    ``ValueError`` before anything is allocated.
     """
     t_final = positive("t_final", t_final)
     dt = positive("dt", dt)
     substeps = plant_substeps(dt) if substeps is None else positive_int("substeps", substeps)
-    x = finite_array("x0", x0).copy()
+    x = finite_array("x0", x0)
     if x.shape[-1:] != (N_STATES,) or x.ndim > 2:
         raise ValueError(f"x0 must have shape (12,) or (B, 12), got {x.shape}")
     if noise is not None and rng is None:
         raise ValueError("rng must be a numpy.random.Generator when a noise model is given")
     if estimator is not None and x.ndim != 1:
         raise ValueError("an estimator can only be used with a single (unbatched) quadrotor")
+    if not isinstance(limits, InputLimits):
+        raise ValueError(f"limits must be an InputLimits, got {type(limits).__name__}")
     n_steps = int(round(t_final / dt))
     if n_steps < 1:
         raise ValueError(f"t_final={t_final} must be at least one control period dt={dt}")
     schedule = FaultSchedule.coerce(faults)
-    schedule.check(t_final, dt, estimator=estimator is not None and noise is not None)
-    injector = schedule.injector(dt, n_steps)
+    schedule.check(t_final, dt, estimator=estimator is not None and noise is not None, limits=limits)
+    layout = Trace.layout(n_steps, x.shape[:-1], estimator is not None, noise is not None,
+                          schedule.has_actuator_faults)
+    check_memory(Trace.nbytes(layout) + (n_steps + 1) * N_STATES * 8,              # + the reference
+                 f"a closed loop of t_final={t_final} s at dt={dt} s ({n_steps} control periods"
+                 f"{'' if x.ndim == 1 else f', {x.shape[0]} vehicles'})")
+    agent = Agent(None, controller, x, Trace.allocate(layout), dt, estimator, noise, rng,
+                  schedule.injector(dt, n_steps), record_signals=record_signals)
 
     t = dt * np.arange(n_steps + 1)
-    xs = np.empty((n_steps + 1,) + x.shape)
-    us = np.empty((n_steps,) + x.shape[:-1] + (N_INPUTS,))
-    xs[0] = x
-    x_hat = P_diag = zs = None
-    if estimator is not None:
-        x_hat = np.empty((n_steps + 1, N_STATES))
-        P_diag = np.empty((n_steps + 1, N_STATES))
-    if noise is not None:
-        zs = np.full((n_steps + 1, 6), np.nan)
-    info: dict[str, list] = {}
-    signals: dict[str, list] = {}
-    controller.reset()
     wall0 = time.perf_counter()
+    Fleet((agent,), params, dt, substeps).run(t)
 
-    for k in range(n_steps):
-        x_fb = x
-        if noise is not None:
-            z = injector.measure(k, noise.measure(x, rng))
-            zs[k] = z
-            if estimator is not None:
-                estimator.update(z)
-        if estimator is not None:
-            x_hat[k], P_diag[k] = estimator.x, np.diag(estimator.P)
-            x_fb = estimator.x.copy()
-        u = controller(t[k], x_fb)
-        us[k] = injector.actuate(k, u)
-        if schedule.has_actuator_faults:
-            info.setdefault("u_command", []).append(np.array(u, dtype=float))
-        for key, val in getattr(controller, "last_info", {}).items():
-            info.setdefault(key, []).append(val)
-        if record_signals:
-            for key, val in controller.signals.items():
-                signals.setdefault(key, []).append(val)
-        x = plant_step(x, us[k], dt, params, substeps)
-        if noise is not None:
-            x = noise.disturb(x, dt, rng)
-        xs[k + 1] = x
-        if estimator is not None:
-            estimator.predict(u)
-
-    if noise is not None:
-        zs[n_steps] = injector.measure(n_steps, noise.measure(x, rng))
-        if estimator is not None:
-            estimator.update(zs[n_steps])
-    if estimator is not None:
-        x_hat[n_steps], P_diag[n_steps] = estimator.x, np.diag(estimator.P)
-
-    counters = dict(getattr(controller, "counters", {}))
-    counters.update(getattr(estimator, "counters", {}) if estimator is not None else {})
-    if len(schedule):
-        counters.update(injector.counters)
+    trace = agent.trace
+    info = {k: np.asarray(v) for k, v in trace.info.items()}
+    if trace.u_command is not None:
+        info["u_command"] = trace.u_command
     run_meta = {"dt": dt, "t_final": t_final, "substeps": substeps, "n_steps": n_steps}
     if len(schedule):
         run_meta["faults"] = schedule.describe()
     run_meta.update(meta or {})
-    result = Result(t=t, x=xs, u=us, x_ref=reference.states(t), x_hat=x_hat, P_diag=P_diag, z=zs,
-                    info={k: np.asarray(v) for k, v in info.items()},
-                    signals={k: np.asarray(v) for k, v in signals.items()},
-                    counters=counters, meta=run_meta, fault_flags=dict(injector.flags))
+    result = Result(t=t, x=trace.x, u=trace.u, x_ref=reference.states(t), x_hat=trace.x_hat, P_diag=trace.P_diag,
+                    z=trace.z, info=info, signals={k: np.asarray(v) for k, v in trace.signals.items()},
+                    counters=agent.counters(faults=len(schedule) > 0), meta=run_meta,
+                    fault_flags=dict(agent.injector.flags))
     # wall time is kept out of ``meta`` (which must be deterministic) and attached as an attribute
     result.wall_time_s = time.perf_counter() - wall0
     return result

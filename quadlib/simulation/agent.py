@@ -1,0 +1,252 @@
+"""One agent of a closed loop and its control period, sense -> act -> plant -> predict, shared by both engines.
+
+:func:`quadlib.simulation.closed_loop.run_closed_loop` steps a :class:`Fleet` of one :class:`Agent` (one
+quadrotor, or a batch of independent ones); :func:`quadlib.simulation.formation.run_formation` a fleet of n.
+
+The one controller call signature (:class:`Controller`): ``u = controller(t, x_feedback)`` and ``reset()``;
+optional attributes ``last_info`` (per-step values, recorded into ``info``), ``signals`` (recorded on request)
+and ``counters`` (event counts, reported at the end).  The cascade PD, :class:`quadlib.control.nmpc.NMPCController`
+and the formation's followers (:mod:`quadlib.simulation.formation.followers`) all implement it.  A controller
+whose reference depends on other agents (a follower) reads it from a *guidance* object, which its agent
+refreshes (``guidance.update(k, t, x_feedback)``) just before the controller acts.
+
+Per control period ``k`` (time ``t_k = k dt``), :meth:`Fleet.step`:
+
+1. sense (every agent, in order): with a noise model, measure ``z_k = h_mes(x_k) + v_k``, apply the
+   measurement faults and let the estimator fuse it (``estimator.update``); the feedback state is the estimate
+   (with an estimator) or the true state;
+2. act (same agent, before the next one senses): refresh the guidance, ``u_k = controller(t_k, feedback)``,
+   apply the input faults between the command and the plant;
+3. plant: every agent's plant moves to ``x_{k+1}`` (RK4 sub-steps, zero-order hold; the agents are identical,
+   so one batched call);
+4. predict (every agent): process noise, then the estimator predicts with the COMMAND ``u_k`` (it does not
+   know about actuator faults).
+
+Random numbers: each agent draws its measurement and process noise from its own generator only.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from quadlib.simulation.faults import FaultInjector
+from quadlib.vehicle.model import MEASURED_STATES, N_INPUTS, N_STATES, plant_step
+from quadlib.vehicle.params import QuadParams
+
+#: Largest share of the machine's memory (physical, or the container's limit if lower) that the arrays a run
+#: records may take; a longer run is refused before anything is allocated.
+MEMORY_FRACTION = 0.5
+_BYTES_PER_VALUE = 8   # float64
+
+
+class Controller(Protocol):
+    """The one controller call signature of both engines (module docstring)."""
+
+    def reset(self) -> None: ...
+    def __call__(self, t: float, x: np.ndarray) -> np.ndarray: ...
+
+
+class Guidance(Protocol):
+    """A reference that depends on the run's state, refreshed by its agent before the controller acts."""
+
+    def update(self, k: int, t: float, x_feedback: np.ndarray) -> None: ...
+
+
+# --- memory -----------------------------------------------------------------------------------------------
+
+def memory_limit_bytes() -> int | None:
+    """:data:`MEMORY_FRACTION` of the physical memory (or of the cgroup limit if lower); ``None`` if unknown."""
+    total = None
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as fh:
+            text = fh.read().strip()
+        if text.isdigit():
+            total = int(text) if total is None else min(total, int(text))
+    except OSError:
+        pass
+    return None if not total else int(MEMORY_FRACTION * total)
+
+
+def check_memory(nbytes: int, run: str) -> None:
+    """Raise ``ValueError`` if a run described by ``run`` would record ``nbytes`` bytes, above the limit."""
+    limit = memory_limit_bytes()
+    if limit is not None and nbytes > limit:
+        raise ValueError(f"{run} would record {nbytes / 2**30:.3g} GiB of arrays, more than "
+                         f"{MEMORY_FRACTION:.0%} of this machine's memory ({limit / 2**30:.3g} GiB allowed): "
+                         f"shorten t_final, lengthen dt or record less")
+
+
+# --- what an agent records --------------------------------------------------------------------------------
+
+@dataclass
+class Trace:
+    """What one agent records over ``K`` control periods (preallocated; may be views into a fleet's arrays).
+
+    ``x`` (K+1, [B,] 12) true states, ``u`` (K, [B,] 4) inputs the plant received, ``x_hat`` / ``P_diag``
+    (K+1, 12) estimate and variances (with an estimator), ``z`` (K+1, 6) measurements (with a noise model;
+    NaN = missing), ``u_command`` (K, [B,] 4) the controller's commands (runs with actuator faults);
+    ``info`` / ``signals``: per key, the list of the controller's per-step ``last_info`` / ``signals`` values.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    x_hat: np.ndarray | None = None
+    P_diag: np.ndarray | None = None
+    z: np.ndarray | None = None
+    u_command: np.ndarray | None = None
+    info: dict[str, list] = field(default_factory=dict)
+    signals: dict[str, list] = field(default_factory=dict)
+
+    @staticmethod
+    def layout(n_steps: int, batch: tuple = (), estimator: bool = False, noise: bool = False,
+               commands: bool = False) -> dict[str, tuple[tuple, float | None]]:
+        """Per recorded array: (shape, fill value or ``None`` for uninitialised), ``batch`` = () or (B,)."""
+        out = {"x": ((n_steps + 1,) + batch + (N_STATES,), None), "u": ((n_steps,) + batch + (N_INPUTS,), None)}
+        if estimator:
+            out["x_hat"] = ((n_steps + 1, N_STATES), None)
+            out["P_diag"] = ((n_steps + 1, N_STATES), None)
+        if noise:
+            out["z"] = ((n_steps + 1, len(MEASURED_STATES)), np.nan)
+        if commands:
+            out["u_command"] = ((n_steps,) + batch + (N_INPUTS,), None)
+        return out
+
+    @staticmethod
+    def nbytes(layout: dict) -> int:
+        """Bytes of the arrays of a :meth:`layout`."""
+        return sum(int(np.prod(shape)) * _BYTES_PER_VALUE for shape, _ in layout.values())
+
+    @classmethod
+    def allocate(cls, layout: dict) -> "Trace":
+        return cls(**{name: np.empty(shape) if fill is None else np.full(shape, fill)
+                      for name, (shape, fill) in layout.items()})
+
+
+# --- the agent and its step -------------------------------------------------------------------------------
+
+class Agent:
+    """One vehicle (or a batch of identical, independent ones) inside a closed loop.
+
+    Parameters
+    ----------
+    name : label (``None`` for a single-vehicle run);  controller : :class:`Controller`
+    x0 : initial true state (12,) or batch (B, 12);  trace : where the run is recorded (:class:`Trace`)
+    dt : control period [s] (the process noise's interval)
+    estimator : optional filter with ``x``, ``P``, ``update(z)``, ``predict(u)``, ``counters`` (needs ``noise``)
+    noise : optional noise model with ``measure(x, rng) -> z`` and ``disturb(x, dt, rng) -> x``
+    rng : this agent's seeded ``numpy.random.Generator`` (required with ``noise``)
+    injector : this agent's :class:`quadlib.simulation.faults.FaultInjector` (default: no faults)
+    guidance : optional :class:`Guidance` refreshed before the controller acts
+    record_signals : record ``controller.signals`` every step
+
+    After :meth:`sense`, :attr:`feedback` is the state the controller sees at this sample.
+    """
+
+    def __init__(self, name: str | None, controller: Controller, x0: np.ndarray, trace: Trace, dt: float,
+                 estimator=None, noise=None, rng: np.random.Generator | None = None,
+                 injector: FaultInjector | None = None, guidance: Guidance | None = None,
+                 record_signals: bool = False) -> None:
+        if noise is not None and rng is None:
+            raise ValueError("rng must be a numpy.random.Generator when a noise model is given")
+        self.name, self.controller, self.trace, self.dt = name, controller, trace, dt
+        self.estimator, self.noise, self.rng, self.guidance = estimator, noise, rng, guidance
+        self.injector = injector if injector is not None else FaultInjector((), dt, trace.u.shape[0])
+        self.record_signals = record_signals
+        self.state = np.array(x0, dtype=float)
+        self.trace.x[0] = self.state
+        self.feedback = self.state
+        self.command = None
+
+    def sense(self, k: int) -> np.ndarray:
+        """Step 1 at sample ``k``: measure (with faults), fuse, record; returns the feedback state."""
+        tr, est = self.trace, self.estimator
+        if self.noise is not None:
+            z = self.injector.measure(k, self.noise.measure(self.state, self.rng))
+            tr.z[k] = z
+            if est is not None:
+                est.update(z)
+        if est is not None:
+            tr.x_hat[k], tr.P_diag[k] = est.x, np.diag(est.P)
+            self.feedback = est.x.copy()
+        else:
+            self.feedback = self.state
+        return self.feedback
+
+    def act(self, k: int, t: float) -> np.ndarray:
+        """Steps 1-2 at control step ``k``, time ``t`` [s]: sense, guidance, control, input faults, record.
+
+        Returns the input the plant receives.
+        """
+        tr, controller = self.trace, self.controller
+        x_fb = self.sense(k)
+        if self.guidance is not None:
+            self.guidance.update(k, t, x_fb)
+        u = controller(t, x_fb)
+        self.command = u
+        tr.u[k] = self.injector.actuate(k, u)
+        if tr.u_command is not None:
+            tr.u_command[k] = u
+        for key, val in getattr(controller, "last_info", {}).items():
+            tr.info.setdefault(key, []).append(val)
+        if self.record_signals:
+            for key, val in controller.signals.items():
+                tr.signals.setdefault(key, []).append(val)
+        return tr.u[k]
+
+    def settle(self, k: int, x_next: np.ndarray) -> None:
+        """Step 4 after the plant moved to ``x_next``: process noise, record, the estimator predicts."""
+        if self.noise is not None:
+            x_next = self.noise.disturb(x_next, self.dt, self.rng)
+        self.state = x_next
+        self.trace.x[k + 1] = x_next
+        if self.estimator is not None:
+            self.estimator.predict(self.command)
+
+    def counters(self, faults: bool) -> dict[str, int]:
+        """The controller's and the estimator's event counts, and the fault counters if ``faults``."""
+        out = dict(getattr(self.controller, "counters", {}))
+        if self.estimator is not None:
+            out.update(self.estimator.counters)
+        if faults:
+            out.update(self.injector.counters)
+        return out
+
+
+class Fleet:
+    """Identical agents (same ``params``, same control period ``dt``) stepped together (module docstring)."""
+
+    def __init__(self, agents: Sequence[Agent], params: QuadParams, dt: float, substeps: int) -> None:
+        self.agents = tuple(agents)
+        self.params, self.dt, self.substeps = params, dt, substeps
+
+    def step(self, k: int, t: float) -> None:
+        """Control period ``k`` at time ``t`` [s]: every agent senses and acts in order, the plants move, each
+        agent settles."""
+        agents = self.agents
+        u = [a.act(k, t) for a in agents]
+        if len(agents) == 1:
+            x_next = (plant_step(agents[0].state, u[0], self.dt, self.params, self.substeps),)
+        else:
+            x_next = plant_step(np.stack([a.state for a in agents]), np.stack(u), self.dt, self.params,
+                                self.substeps)
+        for a, x in zip(agents, x_next):
+            a.settle(k, x)
+
+    def run(self, t: np.ndarray, after_step: Callable[[int], None] | None = None) -> None:
+        """Reset the controllers, step through the sample times ``t`` (K+1,), then sense the last sample."""
+        for a in self.agents:
+            a.controller.reset()
+        n_steps = t.shape[0] - 1
+        for k in range(n_steps):
+            self.step(k, t[k])
+            if after_step is not None:
+                after_step(k)
+        for a in self.agents:
+            a.sense(n_steps)
