@@ -1,0 +1,166 @@
+"""The n-agent formation engine: builds one :class:`quadlib.simulation.agent.Agent` per quadrotor from a
+:class:`~quadlib.simulation.formation.scenario.FormationScenario` and steps them as one fleet (the per-step order
+is in :mod:`quadlib.simulation.formation`)."""
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+import numpy as np
+
+from quadlib.control.pd import CascadePD
+from quadlib.formation.follower_pd import FollowerPD
+from quadlib.formation.geometry import formation_error, relative_position
+from quadlib.simulation.agent import Agent, Controller, Fleet, Trace, check_memory
+from quadlib.simulation.formation.followers import FollowerGuidance, PDFollowerController
+from quadlib.simulation.formation.result import NOT_NMPC, FormationResult
+from quadlib.simulation.formation.scenario import FormationScenario
+from quadlib.vehicle.model import N_INPUTS, N_STATES, State, plant_substeps
+
+_BYTES = 8   # float64
+
+
+def _horizon(sc: FormationScenario, i: int) -> int:
+    """NMPC horizon of agent ``i`` (0 = leader), 0 for a PD agent."""
+    agent = sc.agents[i]
+    if agent.controller != "nmpc":
+        return 0
+    return int((sc.nmpc if i == 0 else sc.follower_nmpc).horizon)
+
+
+def recorded_bytes(sc: FormationScenario) -> int:
+    """Estimate [bytes] of what a run of ``sc`` records: the result's arrays and the NMPC plans kept per step."""
+    n, n_f, K = len(sc.agents), len(sc.followers), sc.n_steps
+    per_agent = Trace.nbytes(Trace.layout(K, (), sc.estimator, sc.noise is not None, sc.faults.has_actuator_faults))
+    horizons = [_horizon(sc, i) for i in range(n)]
+    samples = (K + 1) * (N_STATES * n + 3 * 3 * n_f + 2 * n_f + n * n)     # x_ref, v_ref/e/e_est, lambda, distances
+    samples += K * 4 * n                                                     # solve statistics
+    plans = sum(K * ((N + 1) * N_STATES + N * N_INPUTS) for N in horizons if N)   # NMPCController.solutions
+    if sc.record_horizons and any(horizons):
+        plans += 2 * K * n * (max(horizons) + 1) * N_STATES                # predictions, reference horizons
+    return n * per_agent + _BYTES * (samples + plans)
+
+
+def _leader_controller(sc: FormationScenario) -> Controller:
+    """Cascade PD (4.1)-(4.13) or NMPC (section 4.3) on the leader's reference, as in a single-vehicle run."""
+    if sc.leader.controller == "nmpc":
+        from quadlib.control.nmpc import NMPC, NMPCController
+        return NMPCController(NMPC(sc.nmpc, sc.params, sc.limits), sc.reference)
+    return CascadePD(sc.leader_gains, sc.reference, sc.dt, sc.params, sc.limits)
+
+
+def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidance) -> Controller:
+    """Follower ``j``'s controller reading its reference from ``guidance``: NMPC (5.49)-(5.59) or PD (5.30)-(5.41)."""
+    if sc.followers[j].controller == "nmpc":
+        from quadlib.control.nmpc import NMPC, NMPCController
+        return NMPCController(NMPC(sc.follower_nmpc, sc.params, sc.limits), guidance)
+    return PDFollowerController(FollowerPD(sc.follower_gains, sc.dt, sc.params, sc.limits, sc.follower_pd_rate,
+                                           sc.follower_feedforward_tau), guidance)
+
+
+def run_formation(scenario: FormationScenario, progress: bool = False) -> FormationResult:
+    """Simulate ``scenario`` (see :mod:`quadlib.simulation.formation` for the per-step order) and return the result.
+
+    ``progress`` shows a tqdm bar.  The run's wall time is attached as ``result.wall_time_s`` (kept out of
+    ``meta``, which is deterministic).  Raises :class:`quadlib.vehicle.model.SingularityError` if an agent
+    diverges, and ``ValueError`` before allocating anything if what the run records would not fit in memory.
+    """
+    if not isinstance(scenario, FormationScenario):
+        raise ValueError(f"scenario must be a FormationScenario, got {type(scenario).__name__}")
+    sc = scenario
+    agents, n, n_f = sc.agents, len(sc.agents), len(sc.followers)
+    dt, n_steps, params = float(sc.dt), sc.n_steps, sc.params
+    check_memory(recorded_bytes(sc), f"the formation run of {n} agents with t_final={sc.t_final} s at dt={dt} s "
+                                     f"({n_steps} control periods, record_horizons={sc.record_horizons})")
+    geo = sc.geometry
+    offsets, yaw_offsets, K = geo.offsets_array, geo.yaw_offsets_array, geo.K_array
+    horizons = [_horizon(sc, i) for i in range(n)]
+    record = sc.record_horizons and any(horizons)
+
+    # what the run records: every agent's trace is a view into the (K+1, n, ...) arrays of the result
+    layout = Trace.layout(n_steps, (), sc.estimator, sc.noise is not None, sc.faults.has_actuator_faults)
+    stacked = {name: np.empty(shape[:1] + (n,) + shape[1:]) if fill is None else np.full(shape[:1] + (n,) + shape[1:], fill)
+               for name, (shape, fill) in layout.items()}
+    x_ref = np.empty((n_steps + 1, n, N_STATES))
+    v_ref = np.empty((n_steps + 1, n_f, 3))
+    e_est = np.empty((n_steps + 1, n_f, 3))
+    ref_h = np.full((n_steps, n, max(horizons) + 1, N_STATES), np.nan) if record else None
+
+    streams = np.random.default_rng(sc.seed).spawn(n)              # one child stream per agent
+    injectors = [sc.faults.injector(dt, n_steps, a.name, a.name in sc.prediction_followers) for a in agents]
+    estimators = [None] * n
+    if sc.estimator:
+        from quadlib.estimation.ekf import EKF
+        estimators = [EKF(sc.ekf, params, np.asarray(a.x0)) for a in agents]
+
+    def make_agent(i: int, controller: Controller, guidance=None) -> Agent:
+        trace = Trace(**{name: arr[:, i] for name, arr in stacked.items()})
+        return Agent(agents[i].name, controller, np.asarray(agents[i].x0), trace, dt, estimators[i], sc.noise,
+                     streams[i], injectors[i], guidance)
+
+    leader = make_agent(0, _leader_controller(sc))
+    fleet_agents, guidances = [leader], []
+    for j in range(n_f):
+        i = j + 1
+        nmpc_follower = horizons[i] > 0
+        guidance = FollowerGuidance(leader, offsets[j], K[j], yaw_offsets[j], dt,
+                                    rows=horizons[i] + 1 if nmpc_follower else 2,
+                                    use_prediction=nmpc_follower and sc.follower_reference == "prediction",
+                                    injector=injectors[i], x_ref=x_ref[:, i], v_ref=v_ref[:, j], errors=e_est[:, j],
+                                    horizons=ref_h[:, i] if record and nmpc_follower else None)
+        guidances.append(guidance)
+        fleet_agents.append(make_agent(i, _follower_controller(sc, j, guidance), guidance))
+
+    t = dt * np.arange(n_steps + 1)
+    wall0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n_steps, desc="formation run")
+    Fleet(fleet_agents, params, dt, plant_substeps(dt)).run(t, after_step=None if bar is None else
+                                                             lambda k: bar.update(1))
+    if bar is not None:
+        bar.close()
+    for g, a in zip(guidances, fleet_agents[1:]):
+        g.finish(n_steps, a.feedback)
+    x_ref[:, 0] = sc.reference.states(t)
+
+    # NMPC statistics, plans and the leader's reference horizons R_X(k) (4.38)
+    solve = {key: np.full((n_steps, n), np.nan) for key in ("solve_time", "iterations", "cost")}
+    solve_ok = np.full((n_steps, n), NOT_NMPC, dtype=np.int8)
+    preds = np.full((n_steps, n, max(horizons) + 1, N_STATES), np.nan) if record else None
+    counters = {}
+    for i, a in enumerate(fleet_agents):
+        info = a.trace.info
+        counters[a.name] = dict(Counter(f"nmpc_status_{s.status}" for s in getattr(a.controller, "solutions", ())))
+        counters[a.name].update(a.counters(faults=len(sc.faults) > 0))
+        if "solve_time" not in info:
+            continue
+        for key, values in solve.items():
+            values[:, i] = info[key]
+        solve_ok[:, i] = np.asarray(info["success"], dtype=bool)
+        if record:
+            preds[:, i, :horizons[i] + 1] = info["prediction"]
+    if record and horizons[0]:
+        ref_h[:, 0, :horizons[0] + 1] = sc.reference.states(t[:-1, None] + sc.nmpc.dt * np.arange(horizons[0] + 1))
+
+    # true formation quantities
+    xs = stacked["x"]
+    leader_true = xs[:, 0]
+    e_true = np.stack([formation_error(leader_true, xs[:, j + 1], offsets[j], yaw_offsets[j]) for j in range(n_f)],
+                      axis=1)
+    lam = np.stack([relative_position(leader_true, xs[:, j + 1]) for j in range(n_f)], axis=1)
+    pos = xs[..., [State.X, State.Y, State.Z]]
+    distances = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
+
+    kinds = sorted({kind for inj in injectors for kind in inj.flags})
+    no_flags = np.zeros(n_steps + 1, dtype=bool)
+    result = FormationResult(
+        t=t, x=xs, u=stacked["u"], x_ref=x_ref, v_ref=v_ref, formation_error=e_true, relative_position=lam,
+        distances=distances, solve_time=solve["solve_time"], solve_iterations=solve["iterations"],
+        solve_cost=solve["cost"], solve_success=solve_ok, x_hat=stacked.get("x_hat"), P_diag=stacked.get("P_diag"),
+        z=stacked.get("z"), formation_error_est=e_est if sc.estimator else None, predictions=preds,
+        reference_horizons=ref_h, u_command=stacked.get("u_command"), counters=counters, meta=sc.describe(),
+        fault_flags={kind: np.stack([inj.flags.get(kind, no_flags) for inj in injectors], axis=1) for kind in kinds})
+    result.wall_time_s = time.perf_counter() - wall0
+    return result

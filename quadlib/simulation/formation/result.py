@@ -1,0 +1,136 @@
+"""What a formation run produced: :class:`FormationResult`, saved to and loaded from ONE ``.npz`` file."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from quadlib.formation.geometry import desired_position
+from quadlib.simulation.closed_loop import Result
+from quadlib.simulation.persistence import SavedArrays
+
+#: Value of ``FormationResult.solve_success`` for agents that do not solve an NLP.
+NOT_NMPC = -1
+
+
+@dataclass
+class FormationResult(SavedArrays):
+    """Everything a formation run produced; ``n`` agents (leader first), ``n_f = n - 1`` followers.
+
+    Arrays (``K`` control periods)
+    ------------------------------
+    t : (K+1,) sample times [s]
+    x : (K+1, n, 12) true states;  u : (K, n, 4) inputs applied to the plants
+    u_command : (K, n, 4) the controllers' commands when the run has actuator faults (else ``None``; then
+        they equal ``u``)
+    x_ref : (K+1, n, 12) each agent's reference at t_k (leader: its trajectory; follower: row 0 of its
+        reference horizon, positions (5.64), velocities (5.25)/(5.63))
+    v_ref : (K+1, n_f, 3) formation-controller output v_i^ref = [v_x, v_y (follower body frame), psi'] (5.25)
+    formation_error : (K+1, n_f, 3) e_i of (5.14)-(5.16) from the TRUE states [m, m, rad]
+    formation_error_est : (K+1, n_f, 3) the same from the feedback (estimated) states, or ``None``
+    relative_position : (K+1, n_f, 2) true lambda_i of (5.6)-(5.7) [m]
+    distances : (K+1, n, n) true 3-D distances between agents [m]
+    x_hat, P_diag : (K+1, n, 12) EKF estimates and variances, or ``None``
+    z : (K+1, n, 6) measurements, or ``None`` (no noise model)
+    predictions : (K, n, N+1, 12) NMPC predicted states P_{i,X}(k), N the longest horizon of the run (rows
+        beyond an agent's own horizon, and PD agents, are NaN), or ``None``
+    reference_horizons : (K, n, N+1, 12) NMPC reference matrices R_{i,X}(k) (NaN for PD agents), or ``None``
+    solve_time [s], solve_iterations, solve_cost : (K, n) NMPC statistics (NaN for PD agents)
+    solve_success : (K, n) int8: 1 solved, 0 solver failure, -1 (``NOT_NMPC``) agent without NMPC
+
+    fault_flags : per fault kind of the run's schedule, a boolean (K+1, n) array: that fault is active on
+        agent i at t_k (:mod:`quadlib.simulation.faults`)
+
+    counters : per agent name, event counts (EKF, NMPC statuses, the ``fault_*`` counters);  meta : the
+    scenario description (JSON).  ``save``/``load``: ONE ``.npz`` file (:mod:`quadlib.simulation.persistence`).
+    """
+
+    ARRAY_DICTS = {"fault_flags": "fault__"}
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    x_ref: np.ndarray
+    v_ref: np.ndarray
+    formation_error: np.ndarray
+    relative_position: np.ndarray
+    distances: np.ndarray
+    solve_time: np.ndarray
+    solve_iterations: np.ndarray
+    solve_cost: np.ndarray
+    solve_success: np.ndarray
+    x_hat: np.ndarray | None = None
+    P_diag: np.ndarray | None = None
+    z: np.ndarray | None = None
+    formation_error_est: np.ndarray | None = None
+    predictions: np.ndarray | None = None
+    reference_horizons: np.ndarray | None = None
+    u_command: np.ndarray | None = None
+    counters: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+    fault_flags: dict = field(default_factory=dict)
+
+    @property
+    def fault_active(self) -> np.ndarray:
+        """Boolean (K+1, n): some fault is active on agent i at t_k."""
+        active = np.zeros(self.x.shape[:2], dtype=bool)
+        for flags in self.fault_flags.values():
+            active |= flags
+        return active
+
+    # --- convenience views ----------------------------------------------------------------------------
+    @property
+    def agent_names(self) -> list[str]:
+        return list(self.meta["agents"])
+
+    @property
+    def n_agents(self) -> int:
+        return self.x.shape[1]
+
+    def index(self, name: str) -> int:
+        """Index of the agent called ``name`` (0 = leader)."""
+        try:
+            return self.agent_names.index(name)
+        except ValueError:
+            raise ValueError(f"no agent named {name!r}; agents are {self.agent_names}") from None
+
+    def leader_distance(self) -> np.ndarray:
+        """(K+1, n_f) true distance of each follower to the leader [m]."""
+        return self.distances[:, 0, 1:]
+
+    def planar_distance_error(self) -> np.ndarray:
+        """(K+1, n_f) |lambda_i| - |lambda_i^d| in the x-y plane [m]."""
+        lam_d = np.asarray(self.meta["offsets"], float)
+        return np.linalg.norm(self.relative_position, axis=-1) - np.hypot(lam_d[:, 0], lam_d[:, 1])
+
+    def formation_error_rms(self, t_start: float = 0.0, est: bool = False) -> np.ndarray:
+        """(n_f,) RMS over t >= ``t_start`` of the planar formation error |(e_x, e_y)| [m]."""
+        e = self.formation_error_est if est else self.formation_error
+        if e is None:
+            raise ValueError("this run has no estimated formation error (estimator was off)")
+        mask = self.t >= t_start - 1e-12
+        return np.sqrt(np.mean(np.sum(e[mask][..., :2] ** 2, axis=-1), axis=0))
+
+    def agent_result(self, agent: int | str) -> Result:
+        """One agent's run as a single-agent :class:`quadlib.simulation.closed_loop.Result` (for the chapter-4
+        metrics/plots)."""
+        i = self.index(agent) if isinstance(agent, str) else int(agent)
+        info = {}
+        if self.solve_success[:, i].min() != NOT_NMPC:
+            info = {"solve_time": self.solve_time[:, i], "iterations": self.solve_iterations[:, i],
+                    "cost": self.solve_cost[:, i], "success": self.solve_success[:, i].astype(bool)}
+        meta = {"agent": self.agent_names[i], "controller": self.meta["controllers"][i],
+                "dt": self.meta["dt"], "t_final": self.meta["t_final"], "n_steps": self.meta["n_steps"]}
+        pick = lambda a: None if a is None else a[:, i]  # noqa: E731
+        if self.u_command is not None:
+            info["u_command"] = self.u_command[:, i]
+        return Result(t=self.t, x=self.x[:, i], u=self.u[:, i], x_ref=self.x_ref[:, i], x_hat=pick(self.x_hat),
+                      P_diag=pick(self.P_diag), z=pick(self.z), info=info,
+                      counters=dict(self.counters.get(self.agent_names[i], {})), meta=meta,
+                      fault_flags={k: v[:, i] for k, v in self.fault_flags.items()})
+
+
+def desired_positions(result: FormationResult) -> np.ndarray:
+    """(K+1, n_f, 2) desired follower positions (5.64) around the TRUE leader [m] (for plots of the 'V')."""
+    lam_d = np.asarray(result.meta["offsets"], float)
+    return np.stack([desired_position(result.x[:, 0], lam_d[j]) for j in range(lam_d.shape[0])], axis=1)
