@@ -27,7 +27,7 @@ import numpy as np
 
 from quadlib.core.validate import finite_array, positive, positive_int
 from quadlib.simulation.agent import Agent, Controller, Fleet, Trace, check_memory
-from quadlib.simulation.faults import FaultSchedule
+from quadlib.simulation.faults import FaultSchedule, any_fault_active
 from quadlib.simulation.persistence import SavedArrays
 from quadlib.vehicle.model import N_STATES, plant_substeps
 from quadlib.vehicle.params import InputLimits, QuadParams
@@ -68,10 +68,7 @@ class Result(SavedArrays):
     @property
     def fault_active(self) -> np.ndarray:
         """Boolean (K+1,): some fault is active at t_k (all False for a fault-free run)."""
-        active = np.zeros(self.t.shape, dtype=bool)
-        for flags in self.fault_flags.values():
-            active |= flags
-        return active
+        return any_fault_active(self.fault_flags, self.t.shape)
 
     @property
     def x_feedback(self) -> np.ndarray:

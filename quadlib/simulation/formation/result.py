@@ -7,6 +7,7 @@ import numpy as np
 
 from quadlib.formation.geometry import desired_position
 from quadlib.simulation.closed_loop import Result
+from quadlib.simulation.faults import any_fault_active
 from quadlib.simulation.persistence import SavedArrays
 
 #: Value of ``FormationResult.solve_success`` for agents that do not solve an NLP.
@@ -73,10 +74,7 @@ class FormationResult(SavedArrays):
     @property
     def fault_active(self) -> np.ndarray:
         """Boolean (K+1, n): some fault is active on agent i at t_k."""
-        active = np.zeros(self.x.shape[:2], dtype=bool)
-        for flags in self.fault_flags.values():
-            active |= flags
-        return active
+        return any_fault_active(self.fault_flags, self.x.shape[:2])
 
     # --- convenience views ----------------------------------------------------------------------------
     @property
