@@ -123,10 +123,19 @@ class Trace:
         """Bytes of the arrays of a :meth:`layout`."""
         return sum(int(np.prod(shape)) * _BYTES_PER_VALUE for shape, _ in layout.values())
 
+    @staticmethod
+    def arrays(layout: dict, n_agents: int | None = None) -> dict[str, np.ndarray]:
+        """The arrays of a :meth:`layout`; with ``n_agents``, one more axis after time (one slice per agent)."""
+        out = {}
+        for name, (shape, fill) in layout.items():
+            if n_agents is not None:
+                shape = shape[:1] + (n_agents,) + shape[1:]
+            out[name] = np.empty(shape) if fill is None else np.full(shape, fill)
+        return out
+
     @classmethod
     def allocate(cls, layout: dict) -> "Trace":
-        return cls(**{name: np.empty(shape) if fill is None else np.full(shape, fill)
-                      for name, (shape, fill) in layout.items()})
+        return cls(**cls.arrays(layout))
 
 
 # --- the agent and its step -------------------------------------------------------------------------------

@@ -52,6 +52,7 @@ def run_chapter4_pd(gains: PDGains, t_final: float, params: QuadParams = QuadPar
     estimator, noise, rng = _estimation(ekf, PD_DT, params, noise, seed)
     return run_closed_loop(controller, reference, chapter4_x0(), t_final, PD_DT, params,
                            estimator=estimator, noise=noise, rng=rng, record_signals=True, faults=faults,
+                           limits=limits,
                            meta={"controller": "PD", "ekf": ekf, "seed": seed, "gains": gains.as_array().tolist()})
 
 

@@ -79,8 +79,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
 
     # what the run records: every agent's trace is a view into the (K+1, n, ...) arrays of the result
     layout = Trace.layout(n_steps, (), sc.estimator, sc.noise is not None, sc.faults.has_actuator_faults)
-    stacked = {name: np.empty(shape[:1] + (n,) + shape[1:]) if fill is None else np.full(shape[:1] + (n,) + shape[1:], fill)
-               for name, (shape, fill) in layout.items()}
+    stacked = Trace.arrays(layout, n_agents=n)
     x_ref = np.empty((n_steps + 1, n, N_STATES))
     v_ref = np.empty((n_steps + 1, n_f, 3))
     e_est = np.empty((n_steps + 1, n_f, 3))
