@@ -1,4 +1,5 @@
-"""Property-based tests (hypothesis) of the model and the PD controller."""
+"""Property-based tests (hypothesis) of the model, the PD controller, the EKF, the formation kinematics and the
+actuator faults."""
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -131,3 +132,31 @@ def test_formation_error_model_matches_finite_difference(pl, pf, vl, vf, yaw, ra
     vfx, vfy, psidot_f = leader_motion(xf)
     A, B = error_model(e_of(0.0), lam_d, np.array([vlx, vly]), psidot_l, 0.0)
     assert np.allclose(A + B @ np.array([vfx, vfy, psidot_f]), fd, atol=1e-5)
+
+
+_LIM = InputLimits()
+_input_index = st.integers(0, 3)
+
+
+@settings(max_examples=150, deadline=None)
+@given(u=st.tuples(st.floats(0.0, 2.1), *[st.floats(-2.0, 2.0)] * 3),
+       stuck=st.lists(st.tuples(_input_index, st.one_of(st.none(), st.floats(0.0, 1.0)), st.floats(0.0, 0.3)),
+                      max_size=3),
+       losses=st.lists(st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 0.3)), max_size=3),
+       k=st.integers(0, 40))
+def test_actuator_faults_within_the_limits_keep_the_plant_input_within_them(u, stuck, losses, k):
+    """Any accepted schedule of stuck actuators (values drawn inside InputLimits) and thrust losses gives the
+    plant an input inside the limits, and never modifies the controller's command."""
+    from quadlib.simulation.faults import FaultSchedule, StuckActuator, ThrustLoss
+    faults = []
+    for idx, where, start in stuck:                    # where: None = latch the command, else a point of the range
+        lo, hi = _LIM.u_min[idx], _LIM.u_max[idx]
+        faults.append(StuckActuator(start, idx, value=None if where is None else lo + where * (hi - lo)))
+    faults += [ThrustLoss(start, fraction=fraction) for fraction, start in losses]
+    schedule = FaultSchedule(tuple(faults))
+    schedule.check(0.5, 0.01, limits=_LIM)
+    injector = schedule.injector(0.01, 50)
+    command = np.array(u)
+    applied = injector.actuate(k, command)
+    assert np.array_equal(command, np.array(u))
+    assert np.all(applied >= _LIM.u_min) and np.all(applied <= _LIM.u_max)
