@@ -106,8 +106,6 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     x = finite_array("x0", x0)
     if x.shape[-1:] != (N_STATES,) or x.ndim > 2:
         raise ValueError(f"x0 must have shape (12,) or (B, 12), got {x.shape}")
-    if noise is not None and rng is None:
-        raise ValueError("rng must be a numpy.random.Generator when a noise model is given")
     if estimator is not None and x.ndim != 1:
         raise ValueError("an estimator can only be used with a single (unbatched) quadrotor")
     if not isinstance(limits, InputLimits):

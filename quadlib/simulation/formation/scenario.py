@@ -85,7 +85,7 @@ class FormationScenario:
         follower PD (see :class:`quadlib.formation.follower_pd.FollowerPD`)
     leader_gains : cascade PD gains of a PD leader (Table 4.3)
     follower_gains : velocity PD gains of PD followers (Table 5.1)
-    limits : input saturations (Tables 4.3 / 5.1)
+    limits : input saturations (Tables 4.3 / 5.1); also the actuators' range, which fault values must lie in
     reference : the leader's reference (``states(t)``); ``None`` -> section 5.3 helix with psi = 0
     seed : seed of the run's single ``numpy.random.Generator``
     record_horizons : keep every NMPC agent's predicted states and reference horizon at every step
