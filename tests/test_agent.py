@@ -49,6 +49,15 @@ def test_nmpc_followers_read_their_guidance_as_a_reference():
     assert all(sum(v for k, v in c.items() if k.startswith("nmpc_status_")) == 10 for c in r.counters.values())
 
 
+def test_the_formation_reference_covers_only_the_current_horizon():
+    from quadlib.simulation.formation.followers import FollowerGuidance
+    guidance = FollowerGuidance(None, (-1.0, -1.0), (1.0, 1.0, 1.0), 0.0, 0.05, rows=11, use_prediction=False,
+                                injector=None, x_ref=None, v_ref=None, errors=None)
+    with pytest.raises(ValueError, match=r"covers the 11 samples of the current horizon, asked for times of "
+                                         r"shape \(\)"):
+        guidance.states(0.0)
+
+
 # --- physically impossible fault values ---------------------------------------------------------------------
 
 @pytest.mark.parametrize("fault, match", [

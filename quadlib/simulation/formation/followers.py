@@ -72,10 +72,8 @@ class FollowerGuidance:
         self.x_ref[k], self.v_ref[k], self.errors[k] = h.states[0], h.v_body[0], h.errors[0]
 
     def states(self, t) -> np.ndarray:
-        """The reference as a controller reads it: at the current step's horizon times ``t`` (rows,) the
-        horizon (rows, 12), at a scalar time its first row (12,)."""
-        if np.ndim(t) == 0:
-            return self.current.states[0]
+        """The reference as a controller reads it: at the current step's horizon times ``t`` (rows,), the
+        horizon (rows, 12) built by :meth:`update`."""
         if np.shape(t) != (self.rows,):
             raise ValueError(f"the formation reference covers the {self.rows} samples of the current horizon, "
                              f"asked for times of shape {np.shape(t)}")
