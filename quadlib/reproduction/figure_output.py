@@ -15,7 +15,6 @@ from __future__ import annotations
 import base64
 import io
 import logging
-import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from quadlib.core.io import atomic_write_bytes
 from quadlib.vehicle.model import INPUT_UNITS, N_INPUTS, N_STATES, STATE_UNITS
 
 log = logging.getLogger(__name__)
@@ -119,17 +119,6 @@ def render(fig, fmt: str = "png") -> bytes:
     return buffer.getvalue()
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` whole or not at all (temporary file in the same folder, then rename)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def save_figure(fig, number: str, figures_dir: str | Path, vector: str = "pdf") -> FigureFiles:
     """Save ``fig`` as ``figures_dir/fig_<number>.png`` (:data:`PNG_DPI`) and ``.pdf`` (or ``.svg``), both
     free of run-dependent metadata so reruns are byte-identical.  The figure stays open."""
@@ -139,8 +128,8 @@ def save_figure(fig, number: str, figures_dir: str | Path, vector: str = "pdf") 
     folder.mkdir(parents=True, exist_ok=True)
     stem = figure_stem(number)
     files = FigureFiles(folder / f"{stem}.png", folder / f"{stem}.{vector}")
-    _write_bytes(files.png, render(fig, "png"))
-    _write_bytes(files.vector, render(fig, vector))
+    atomic_write_bytes(files.png, render(fig, "png"))
+    atomic_write_bytes(files.vector, render(fig, vector))
     log.info("saved %s and %s", files.png, files.vector.name)
     return files
 
