@@ -1,0 +1,61 @@
+"""Studies defined by name, each in a full size and a quick size (for CI): ``python -m quadlib study <name>``.
+
+:data:`STUDIES` maps a name to a :class:`NamedStudy`; :func:`get_study` returns its definition.  The quick
+size runs the same factors on fewer levels, seeds and simulated seconds, so that the whole machinery
+(cluster, store, resume) is exercised in seconds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from quadlib.simulation.studies import formation_kind  # noqa: F401 - registers the 'formation' run kind
+from quadlib.simulation.studies.design import Levels, Range, StudyDefinition
+
+
+@dataclass(frozen=True)
+class NamedStudy:
+    """A study in its two sizes."""
+
+    full: StudyDefinition
+    quick: StudyDefinition
+
+    @property
+    def description(self) -> str:
+        return self.full.description
+
+
+def _formation_grid(quick: bool) -> StudyDefinition:
+    return StudyDefinition(
+        name="formation-quick" if quick else "formation", run_kind="formation",
+        factors={"controller": ("pd", "nmpc"), "follower_reference": ("prediction", "naive"),
+                 "estimator": (True,) if quick else (False, True),
+                 "gps_noise_scale": (1.0, 5.0) if quick else (1.0, 5.0, 15.0),
+                 "t_final": (2.0,) if quick else (20.0,)},
+        seeds=(0,) if quick else (0, 1, 2),
+        description="chapter-5 'V' formation: PD vs NMPC, prediction vs naive follower references, with and "
+                    "without the EKF, GPS noise from RTK-grade (x1) to metre-class (x15)")
+
+
+def _formation_sensors(quick: bool) -> StudyDefinition:
+    return StudyDefinition(
+        name="formation-sensors-quick" if quick else "formation-sensors", run_kind="formation", design="sample",
+        factors={"controller": Levels(("pd", "nmpc")), "estimator": (True,),
+                 "gps_noise_scale": Range(1.0, 30.0), "ahrs_noise_scale": Range(1.0, 10.0),
+                 "t_final": (2.0,) if quick else (20.0,)},
+        n_samples=4 if quick else 24, sample_seed=0, seeds=(0,) if quick else (0, 1),
+        description="EKF-based formation under a random sample of GPS (x1-x30) and AHRS (x1-x10) noise levels, "
+                    "PD and NMPC")
+
+
+#: The named studies.
+STUDIES = {
+    "formation": NamedStudy(_formation_grid(False), _formation_grid(True)),
+    "formation-sensors": NamedStudy(_formation_sensors(False), _formation_sensors(True)),
+}
+
+
+def get_study(name: str, quick: bool = False) -> StudyDefinition:
+    """The definition of the named study (quick or full size), or ``ValueError`` listing the names."""
+    if name not in STUDIES:
+        raise ValueError(f"unknown study {name!r}; defined studies: {sorted(STUDIES)}")
+    return STUDIES[name].quick if quick else STUDIES[name].full
