@@ -1,4 +1,5 @@
-"""Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...]`` and ``python -m quadlib bench``."""
+"""Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...]``, ``python -m quadlib bench`` and
+``python -m quadlib study <name> [--quick] [--scheduler tcp://host:8786] [--output DIR]``."""
 from __future__ import annotations
 
 import argparse
@@ -17,6 +18,17 @@ def main(argv: list[str] | None = None) -> int:
     bench = sub.add_parser("bench", help="NMPC backend and GA benchmark (writes results/bench.json)")
     bench.add_argument("--quick", action="store_true", help="short benchmark for CI")
     bench.add_argument("--output", type=Path, default=None, help="JSON file (default results/bench.json)")
+    bench.add_argument("--only", choices=("study",), default=None,
+                       help="run only this section and update it in the JSON file (study: runs/s serial vs Dask)")
+    study = sub.add_parser("study", help="run a named parameter study on Dask (rows in a Parquet store)")
+    study.add_argument("name", nargs="?", help="study name (--list shows them)")
+    study.add_argument("--quick", action="store_true", help="the study's quick size (CI)")
+    study.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="existing Dask scheduler, e.g. tcp://host:8786 (default: $QUADLIB_DASK_SCHEDULER, "
+                            "else a LocalCluster with one worker per core)")
+    study.add_argument("--output", type=Path, default=None, help="store folder (default results/studies/<study>)")
+    study.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: cores)")
+    study.add_argument("--list", action="store_true", help="list the defined studies and exit")
     args = parser.parse_args(argv)
 
     if args.command == "reproduce":
@@ -31,10 +43,45 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reports: {index}")
         return 0
     if args.command == "bench":
+        if args.only == "study":
+            from quadlib.reproduction.bench import study_main
+
+            return study_main(quick=args.quick, output=args.output)
         from quadlib.reproduction.bench import main as bench_main
 
         return bench_main(quick=args.quick, output=args.output)
+    if args.command == "study":
+        return _study(args)
     return 2
+
+
+def _study(args) -> int:
+    """``quadlib study``: 0 when every run of the design is stored (failed runs are rows too), 1 otherwise."""
+    import logging
+
+    from quadlib.simulation.studies import STUDIES, get_study, run_study
+
+    if args.list or not args.name:
+        for name, named in STUDIES.items():
+            print(f"{name:20s} {len(named.full.runs()):5d} runs ({len(named.quick.runs())} quick)  {named.description}")
+        return 0 if args.list else 2
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logger = logging.getLogger("quadlib")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        report = run_study(get_study(args.name, quick=args.quick), args.output, scheduler=args.scheduler,
+                           n_workers=args.workers)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: the rows received are stored; run the same command again to continue", file=sys.stderr)
+        return 130
+    print(report.summary())
+    print(f"dashboard: {report.dashboard}" if report.dashboard else "dashboard: not started (nothing to run)")
+    return 0 if report.complete else 1
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import importlib.util
 import logging
 import os
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -28,7 +29,7 @@ from typing import Callable, Iterator
 from quadlib.core.validate import positive, positive_int
 from quadlib.simulation.studies.design import StudyDefinition
 from quadlib.simulation.studies.kinds import RunRecord, execute_run
-from quadlib.simulation.studies.store import StudyStore
+from quadlib.simulation.studies.store import StudyStore, check_store, stored_run_ids
 
 log = logging.getLogger(__name__)
 
@@ -176,28 +177,31 @@ def run_study(definition: StudyDefinition, output: str | Path | None = None, *, 
     flush_seconds = positive("flush_seconds", flush_seconds)
     started = time.perf_counter()
     kind, runs = definition.kind, definition.runs()
-    with StudyStore.open(output if output is not None else default_store(definition), definition) as store:
+    path = Path(output) if output is not None else default_store(definition)
+    stored = stored_run_ids(path) if check_store(path, definition) else set()   # refuses a foreign store early
+    report = StudyReport(definition.name, path, definition.definition_hash, len(runs), 0, 0, 0, 0,
+                         scheduler_address(scheduler) if client is None else str(client.scheduler.address), 0, None,
+                         0.0, 0.0)
+    if all(r.run_id in stored for r in runs):
+        log.info("study %s: all %d runs already stored in %s", definition.name, len(runs), path)
+        report.n_already_stored = len(runs)
+        report.wall_s = time.perf_counter() - started
+        return report
+    context = contextlib.nullcontext(client) if client is not None else dask_client(
+        scheduler, n_workers, connect_timeout, dashboard_address)
+    with context as c, StudyStore.open(path, definition) as store:    # connected first: a failure creates nothing
         stored = store.stored_run_ids()
         todo = [r for r in runs if r.run_id not in stored]
-        n_stored = len(runs) - len(todo)
-        report = StudyReport(definition.name, store.path, definition.definition_hash, len(runs), n_stored, 0, 0, 0,
-                             scheduler_address(scheduler) if client is None else str(client.scheduler.address), 0,
-                             None, 0.0, 0.0)
-        if not todo:
-            log.info("study %s: all %d runs already stored in %s", definition.name, len(runs), store.path)
-            report.wall_s = time.perf_counter() - started
-            return report
-        context = contextlib.nullcontext(client) if client is not None else dask_client(
-            scheduler, n_workers, connect_timeout, dashboard_address)
-        with context as c:
-            report.n_workers = len(c.scheduler_info().get("workers", {}))
-            report.dashboard = dashboard_of(c)
-            log.info("study %s: %d runs to do (%d stored) on %s, %d workers; Dask dashboard: %s", definition.name,
-                     len(todo), n_stored, report.scheduler or "a LocalCluster", report.n_workers, report.dashboard)
-            if report.n_workers == 0:
-                log.warning("the scheduler has no workers yet: the runs wait until a 'dask worker' connects")
-            _collect(c, as_completed, definition, kind, todo, store, report, progress, flush_rows, flush_seconds,
-                     on_record)
+        report.n_already_stored = len(runs) - len(todo)
+        report.n_workers = len(c.scheduler_info().get("workers", {}))
+        report.dashboard = dashboard_of(c)
+        log.info("study %s: %d runs to do (%d stored) on %s, %d workers; Dask dashboard: %s", definition.name,
+                 len(todo), report.n_already_stored, report.scheduler or "a LocalCluster", report.n_workers,
+                 report.dashboard)
+        if report.n_workers == 0:
+            log.warning("the scheduler has no workers yet: the runs wait until a 'dask worker' connects")
+        _collect(c, as_completed, definition, kind, todo, store, report, progress, flush_rows, flush_seconds,
+                 on_record)
     report.wall_s = time.perf_counter() - started
     log.info("%s", report.summary())
     return report
@@ -212,8 +216,9 @@ def _collect(client, as_completed, definition, kind, todo, store, report, progre
         bar = tqdm(total=report.n_runs, initial=report.n_already_stored, desc=f"study {definition.name}",
                    unit="run")
     t0 = time.perf_counter()
+    attempt = uuid.uuid4().hex[:8]               # keys never collide with cancelled tasks of an interrupted attempt
     futures = [client.submit(execute_run, kind, r.run_id, r.factors, r.seed, definition.keep_series,
-                             key=f"quadlib-run-{definition.definition_hash}-{r.run_id}") for r in todo]
+                             key=f"quadlib-run-{r.run_id}-{attempt}") for r in todo]
     buffer: list[RunRecord] = []
     received: set = set()
     last_flush = time.perf_counter()

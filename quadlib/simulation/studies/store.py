@@ -94,18 +94,12 @@ class StudyStore:
     def open(cls, path: str | Path, definition: StudyDefinition) -> "StudyStore":
         """Create the store of ``definition`` at ``path``, or open it if it is that definition's store.
 
-        Refuses (:class:`StoreMismatchError`) a store of another definition, a non-empty folder that is no
-        study store, and a store whose lock another process holds.  Cleans what an interrupted writer left.
+        Refuses (:class:`StoreMismatchError`) a store of another definition and a non-empty folder that is no
+        study store (:func:`check_store`), and a store whose lock another process holds.  Cleans what an
+        interrupted writer left.
         """
-        if not isinstance(definition, StudyDefinition):
-            raise ValueError(f"definition must be a StudyDefinition, got {type(definition).__name__}")
         path = Path(path)
-        if path.exists() and not path.is_dir():
-            raise ValueError(f"study store {str(path)!r} is a file, not a folder")
-        sidecar = path / SIDECAR
-        if path.is_dir() and not sidecar.exists() and any(p.name != LOCK for p in path.iterdir()):
-            raise StoreMismatchError(f"{str(path)!r} is not empty and holds no {SIDECAR}: it is no quadlib study "
-                                     f"store; choose another output folder")
+        exists = check_store(path, definition)
         path.mkdir(parents=True, exist_ok=True)
         lock_fh = open(path / LOCK, "a+")                                  # noqa: SIM115 - held while writing
         try:
@@ -116,36 +110,18 @@ class StudyStore:
                              f"{LOCK} held)") from None
         try:
             store = cls(path, definition, lock_fh)
-            store._check_or_create()
+            if not exists:
+                d = definition
+                text = json.dumps({"format": STORE_FORMAT, "definition_hash": d.definition_hash,
+                                   "definition": d.describe(), "columns": d.kind.columns()}, indent=2) + "\n"
+                _atomic_write(path / SIDECAR, lambda fh: fh.write(text.encode()))
+            for sub in (ROWS, SERIES):
+                (path / sub).mkdir(exist_ok=True)
             store._clean()
         except BaseException:
             lock_fh.close()
             raise
         return store
-
-    def _check_or_create(self) -> None:
-        d = self.definition
-        sidecar = self.path / SIDECAR
-        if sidecar.exists():
-            info = json.loads(sidecar.read_text(encoding="utf-8"))
-            if info.get("format") != STORE_FORMAT or info.get("definition_hash") != d.definition_hash:
-                other = info.get("definition", {})
-                raise StoreMismatchError(
-                    f"the store at {str(self.path)!r} was written by another study definition (study "
-                    f"{other.get('name')!r}, hash {info.get('definition_hash')}), not by study {d.name!r} "
-                    f"(hash {d.definition_hash}); rows of different definitions are never mixed: use another "
-                    f"output folder or delete that one")
-        else:
-            text = json.dumps({"format": STORE_FORMAT, "definition_hash": d.definition_hash,
-                               "definition": d.describe(), "columns": d.kind.columns()}, indent=2) + "\n"
-            _atomic_write(sidecar, lambda fh: fh.write(text.encode()))
-        for sub in (ROWS, SERIES):
-            (self.path / sub).mkdir(exist_ok=True)
-        for part in _parts(self.path / ROWS) + _parts(self.path / SERIES):
-            found = (pq.read_schema(part).metadata or {}).get(HASH_KEY, b"").decode()
-            if found != d.definition_hash:
-                raise StoreMismatchError(f"partition {str(part)!r} was written by study definition {found!r}, "
-                                         f"not {d.definition_hash!r}: the store is mixed; refusing it")
 
     def _clean(self) -> None:
         """Remove temporary files and series partitions whose rows partition is missing."""
@@ -172,10 +148,7 @@ class StudyStore:
     # --- reading and writing -------------------------------------------------------------------------
     def stored_run_ids(self) -> set[str]:
         """Run ids of every stored row."""
-        ids: set[str] = set()
-        for part in _parts(self.path / ROWS):
-            ids.update(pq.read_table(part, columns=["run_id"]).column("run_id").to_pylist())
-        return ids
+        return stored_run_ids(self.path)
 
     def write_partition(self, records: Iterable[RunRecord]) -> Path | None:
         """Write the rows (and series) of ``records`` as one new partition; returns the rows file."""
@@ -194,6 +167,46 @@ class StudyStore:
             _atomic_write(self.path / SERIES / name, lambda fh: pq.write_table(table, fh))
         rows = pa.Table.from_pylist([r.row for r in records], schema=self.schema)
         return _atomic_write(self.path / ROWS / name, lambda fh: pq.write_table(rows, fh))
+
+
+def check_store(path: str | Path, definition: StudyDefinition) -> bool:
+    """Whether ``path`` holds the store of ``definition`` (``False``: no store there yet); creates nothing.
+
+    Raises :class:`StoreMismatchError` when the folder holds the store of another definition (in its
+    ``_study.json`` or in any partition's metadata) or is a non-empty folder without ``_study.json``.
+    """
+    if not isinstance(definition, StudyDefinition):
+        raise ValueError(f"definition must be a StudyDefinition, got {type(definition).__name__}")
+    path, d = Path(path), definition
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"study store {str(path)!r} is a file, not a folder")
+    sidecar = path / SIDECAR
+    if not sidecar.exists():
+        if path.is_dir() and any(p.name != LOCK for p in path.iterdir()):
+            raise StoreMismatchError(f"{str(path)!r} is not empty and holds no {SIDECAR}: it is no quadlib study "
+                                     f"store; choose another output folder")
+        return False
+    info = json.loads(sidecar.read_text(encoding="utf-8"))
+    if info.get("format") != STORE_FORMAT or info.get("definition_hash") != d.definition_hash:
+        other = info.get("definition", {})
+        raise StoreMismatchError(
+            f"the store at {str(path)!r} was written by another study definition (study {other.get('name')!r}, "
+            f"hash {info.get('definition_hash')}), not by study {d.name!r} (hash {d.definition_hash}); rows of "
+            f"different definitions are never mixed: use another output folder or delete that one")
+    for part in _parts(path / ROWS) + _parts(path / SERIES):
+        found = (pq.read_schema(part).metadata or {}).get(HASH_KEY, b"").decode()
+        if found != d.definition_hash:
+            raise StoreMismatchError(f"partition {str(part)!r} was written by study definition {found!r}, not "
+                                     f"{d.definition_hash!r}: the store is mixed; refusing it")
+    return True
+
+
+def stored_run_ids(path: str | Path) -> set[str]:
+    """Run ids of every row stored at ``path`` (empty when there is no store)."""
+    ids: set[str] = set()
+    for part in _parts(Path(path) / ROWS):
+        ids.update(pq.read_table(part, columns=["run_id"]).column("run_id").to_pylist())
+    return ids
 
 
 def _read(folder: Path) -> pa.Table:
