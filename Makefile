@@ -32,6 +32,10 @@ smoke: $(STAMP)  ## every notebook in quick mode (outputs under reports/quick/)
 bench: $(STAMP)  ## NMPC backends and GA speed (results/bench.json)
 	$(PY) -m quadlib bench
 
+.PHONY: study
+study: $(STAMP)  ## a named parameter study on Dask: make study STUDY=formation STUDY_ARGS="--quick --scheduler tcp://host:8786"
+	$(PY) -m quadlib study $(or $(STUDY),formation) $(STUDY_ARGS)
+
 lab: $(STAMP)  ## JupyterLab on the notebooks
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
 

@@ -79,9 +79,7 @@ def _study(args) -> int:
     except KeyboardInterrupt:
         print("interrupted: the rows received are stored; run the same command again to continue", file=sys.stderr)
         return 130
-    print(report.summary())
-    print(f"dashboard: {report.dashboard}" if report.dashboard else "dashboard: not started (nothing to run)")
-    return 0 if report.complete else 1
+    return 0 if report.complete else 1                  # the summary and the dashboard address are logged
 
 
 if __name__ == "__main__":

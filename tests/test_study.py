@@ -29,7 +29,7 @@ from quadlib.simulation.studies.store import ROWS, SERIES, SIDECAR
 
 @pytest.fixture(scope="module")
 def client():
-    with dask_client(n_workers=2, dashboard_address=None) as c:
+    with dask_client(n_workers=2, dashboard_address=":0") as c:
         yield c
 
 
@@ -311,3 +311,45 @@ def test_a_grid_is_the_product_of_its_levels_and_each_point_runs_once(counting_k
                                                    "follower_reference": ("prediction", "naive")})
     assert len(formation.runs()) == 3                                     # PD x prediction is PD x naive
     assert json.loads(json.dumps(d.describe())) == d.describe()
+
+
+# --- an existing cluster, and the throughput benchmark ------------------------------------------------------
+
+def test_the_same_study_runs_on_an_existing_cluster_given_by_address(tmp_path, counting_kind, monkeypatch):
+    import subprocess
+    import sys
+
+    from distributed import Client
+
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers",
+                                       "1", "--nthreads", "1", "--no-dashboard"], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        with Client(address, timeout=60) as c:
+            c.wait_for_workers(1, timeout=60)
+        monkeypatch.setenv(SCHEDULER_ENV, address)                         # the environment variable's path
+        definition = StudyDefinition("remote", counting_kind.name, {"level": (1, 2, 3)}, seeds=(0, 1))
+        report = run_study(definition, tmp_path / "s", progress=False)
+        assert report.scheduler == address and report.n_workers == 1 and report.complete
+        assert read_rows(tmp_path / "s").num_rows == 6 and counting_kind.calls() == 6
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            p.wait(timeout=30)
+
+
+def test_the_throughput_benchmark_compares_serial_and_dask_on_the_same_rows(counting_kind):
+    from quadlib.simulation.studies.throughput import measure_throughput
+
+    definition = StudyDefinition("tp", counting_kind.name, {"level": (1, 2, 3)}, seeds=(0, 1))
+    out = measure_throughput(definition, StudyDefinition("warm", counting_kind.name, {"level": (9,)}),
+                             n_workers=2, rounds=1)
+    assert out["n_runs"] == 6 and out["workers"] == 2 and out["identical_rows"] and out["failed_runs"] == 0
+    assert out["speedup"] == out["rounds"][0]["serial_s"] / out["rounds"][0]["dask_compute_s"]
+    assert counting_kind.calls() == 1 + 2 + 6 + 6                # warm-up here and on both workers, then both sides

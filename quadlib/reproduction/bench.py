@@ -54,6 +54,11 @@ FULL = {"single_steps": 200, "horizon": 100, "formation_t_final": 10.0, "ga_popu
         "long_run_t_final": 600.0}
 QUICK = {"single_steps": 20, "horizon": 20, "formation_t_final": 0.5, "ga_population": 15, "ga_t_final": 1.0,
          "long_run_t_final": None}
+#: Sizes of the study-throughput benchmark (:func:`benchmark_study`).
+STUDY_FULL = {"t_final": 5.0, "n_seeds": 6}
+STUDY_QUICK = {"t_final": 0.5, "n_seeds": 2}
+#: Target of the study throughput on 2 cores: LocalCluster(2 workers) runs/s over serial runs/s.
+STUDY_TARGET_SPEEDUP = 1.8
 #: Targets of the issue (ratios against IPOPT measured in the same process, N = 100).
 TARGETS = {"fatrop_speedup": 3.0, "rti_speedup": 10.0, "rti_speedup_stretch": 20.0, "rti_rms_m": 0.01,
            "exact_speedup": 7.0, "first_control_diff": 1e-5, "formation_rtf": 5.0, "formation_rtf_stretch": 10.0}
@@ -270,6 +275,49 @@ def _ga_speed(gains: np.ndarray, config) -> dict:
             "diverged": int(np.sum(single >= DIVERGED_COST)), "max_rel_diff_batched_vs_single": float(np.max(rel))}
 
 
+def benchmark_study(t_final: float = 5.0, n_seeds: int = 6, workers: int = 2) -> dict:
+    """Study throughput (runs/s): the same formation runs (PD and NMPC, EKF on, ``n_seeds`` seeds of
+    ``t_final`` s each) serially in this process and on a LocalCluster of ``workers`` single-threaded
+    processes (:func:`quadlib.simulation.studies.throughput.measure_throughput`), and the speed-up."""
+    from quadlib.simulation.studies import StudyDefinition
+    from quadlib.simulation.studies.throughput import measure_throughput
+
+    factors = {"controller": ("pd", "nmpc"), "estimator": (True,)}
+    study = StudyDefinition("bench-throughput", "formation", {**factors, "t_final": (positive("t_final", t_final),)},
+                            seeds=tuple(range(positive_int("n_seeds", n_seeds))))
+    warm_up = StudyDefinition("bench-warm-up", "formation", {**factors, "t_final": (0.5,)}, seeds=(1000,))
+    out = measure_throughput(study, warm_up, workers)
+    out.update(target_speedup=STUDY_TARGET_SPEEDUP, target_met=out["speedup"] >= STUDY_TARGET_SPEEDUP)
+    return out
+
+
+def _print_study(res: dict) -> None:
+    st = res.get("study", {})
+    if "speedup" in st:
+        load = st["load_average_start"][0], st["load_average_end"][0]
+        print(f"\n(e) study throughput, {st['n_runs']} formation runs: serial {st['serial_runs_per_s']:.3f} runs/s, "
+              f"LocalCluster({st['workers']}) {st['dask_runs_per_s']:.3f} runs/s = {st['speedup']:.2f}x "
+              f"(target {st['target_speedup']}x: {'MET' if st['target_met'] else 'not met'}), identical rows "
+              f"{st['identical_rows']}, load {load[0]:.2f} -> {load[1]:.2f}")
+    elif "error" in st:
+        print(f"\nsection study FAILED: {st['error']}")
+
+
+def study_main(quick: bool = False, output: Path | None = None) -> int:
+    """``python -m quadlib bench --only study``: measure :func:`benchmark_study` and update (only) the
+    ``study`` section of ``results/bench.json`` (or ``output``)."""
+    from quadlib.core.paths import RESULTS_DIR
+
+    path = Path(output) if output is not None else RESULTS_DIR / "bench.json"
+    res = json.loads(path.read_text()) if path.exists() else {"mode": "study only", "machine": machine_info()}
+    ok = _section(res, "study", benchmark_study, **(STUDY_QUICK if quick else STUDY_FULL))
+    res["study"]["mode"] = "quick" if quick else "full"
+    write_json_atomic(res, path)
+    _print_study(res)
+    print(f"\nwrote {path}")
+    return 0 if ok else 1
+
+
 def _rss_mb() -> float:
     """Current resident set size [MB] (Linux /proc; NaN elsewhere)."""
     try:
@@ -466,10 +514,15 @@ def main(quick: bool = False, output: Path | None = None) -> int:
         res["long_run"] = {"skipped": "quick mode"}
     else:
         ok &= _section(res, "long_run", benchmark_long_run, cfg["long_run_t_final"])
+    if quick:
+        res["study"] = {"skipped": "quick mode (python -m quadlib bench --only study --quick)"}
+    else:
+        ok &= _section(res, "study", benchmark_study, **STUDY_FULL)
     if "backends" in res["single"]:
         res["targets"] = evaluate_targets(res["single"], res["formation"], default_backend)
     res["machine"]["load_average_end"] = list(os.getloadavg())
     path = write_json_atomic(res, Path(output) if output is not None else RESULTS_DIR / "bench.json")
     _print_tables(res)
+    _print_study(res)
     print(f"\nwrote {path}")
     return 0 if ok else 1

@@ -75,8 +75,9 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None,
                 connect_timeout: float = CONNECT_TIMEOUT_S, dashboard_address: str | None = ":8787") -> Iterator:
     """A ``distributed.Client`` on the scheduler given (see :func:`scheduler_address`) or on a new LocalCluster
     of ``n_workers`` (default: :func:`usable_cores`) single-threaded worker processes; closed on exit (the
-    LocalCluster too, an existing cluster is left running).  ``dashboard_address`` of the LocalCluster
-    (``None``: no dashboard; without bokeh there is none anyway)."""
+    LocalCluster too, an existing cluster is left running).  ``dashboard_address`` of the LocalCluster: the
+    conventional ``':8787'`` (another free port if taken), ``':0'`` any free port, ``None`` no dashboard (the
+    scheduler's HTTP server still takes 8787 or another port); without bokeh there is no dashboard anyway."""
     from distributed import Client, LocalCluster
 
     address = scheduler_address(scheduler)
@@ -112,7 +113,7 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None,
 
 
 def dashboard_of(client) -> str:
-    """The dashboard address of ``client``'s scheduler, or why there is none."""
+    """The dashboard address of ``client``'s scheduler (its HTTP server), or why there is none."""
     if "dashboard" in client.scheduler_info().get("services", {}):
         return client.dashboard_link
     if not dashboard_available():

@@ -1,0 +1,79 @@
+"""Study throughput: runs per second of the same study executed serially in this process and on a Dask
+LocalCluster (``python -m quadlib bench --only study`` reports it in ``results/bench.json``).
+
+Both sides run the same :func:`quadlib.simulation.studies.kinds.execute_run` on the same points.  Both are
+warmed up first with the runs of ``warm_up`` (imports, CasADi code generation, the JIT cache), outside the
+timing: serially in this process, on the cluster on EVERY worker.  The Dask time is
+:attr:`StudyReport.compute_s` (first submission to last result, Parquet writes included); the cluster's
+start-up and warm-up are reported apart, and in an end-to-end rate.  The rows of the two sides are compared
+(wall times aside): the same run function gives the same rows wherever it runs.  Other processes on the
+machine change both rates: the load averages are reported with the numbers.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+
+from quadlib.core.validate import positive_int
+from quadlib.simulation.studies.design import StudyDefinition
+from quadlib.simulation.studies.engine import dask_client, run_study
+from quadlib.simulation.studies.kinds import execute_run
+from quadlib.simulation.studies.store import read_rows
+
+
+def _execute_all(kind, points) -> int:
+    """Execute ``points`` here (the warm-up; also sent to every worker)."""
+    for p in points:
+        execute_run(kind, p.run_id, p.factors, p.seed, False)
+    return len(points)
+
+
+def _comparable(rows) -> dict:
+    return {r["run_id"]: {k: v for k, v in r.items() if k != "wall_time_s"} for r in rows}
+
+
+def measure_throughput(definition: StudyDefinition, warm_up: StudyDefinition | None = None,
+                       n_workers: int = 2, rounds: int = 2) -> dict:
+    """Serial vs LocalCluster(``n_workers``) runs per second of ``definition`` (see the module docstring).
+
+    ``rounds`` alternations of (serial, Dask) on the same started cluster, so that a change of the machine's
+    load during the measurement hits both sides; the speed-up is total serial time / total Dask time.
+    """
+    n_workers = positive_int("n_workers", n_workers)
+    rounds = positive_int("rounds", rounds)
+    kind, runs = definition.kind, definition.runs()
+    if warm_up is not None and warm_up.run_kind != definition.run_kind:
+        raise ValueError(f"warm_up runs kind {warm_up.run_kind!r}, the study runs {definition.run_kind!r}")
+    warm = warm_up.runs() if warm_up is not None else []
+    n, per_round = len(runs), []
+    load_start = list(os.getloadavg())
+    _execute_all(kind, warm)
+    t0 = time.perf_counter()
+    with dask_client(n_workers=n_workers, dashboard_address=":0") as client:
+        start_s = time.perf_counter() - t0
+        client.run(_execute_all, kind, warm)
+        warm_s = time.perf_counter() - t0 - start_s
+        for _ in range(rounds):
+            t1 = time.perf_counter()
+            serial_rows = [execute_run(kind, p.run_id, p.factors, p.seed, False).row for p in runs]
+            serial_s = time.perf_counter() - t1
+            with tempfile.TemporaryDirectory(prefix="quadlib-study-bench-") as tmp:
+                report = run_study(definition, tmp, client=client, progress=False)
+                dask_rows = read_rows(tmp).to_pylist()
+            per_round.append({"serial_s": serial_s, "dask_compute_s": report.compute_s,
+                              "speedup": serial_s / report.compute_s, "load_average_1min": os.getloadavg()[0],
+                              "mean_run_wall_s_serial": sum(r["wall_time_s"] for r in serial_rows) / n,
+                              "mean_run_wall_s_dask": sum(r["wall_time_s"] for r in dask_rows) / n,
+                              "identical_rows": _comparable(serial_rows) == _comparable(dask_rows)})
+    serial_s = sum(r["serial_s"] for r in per_round)
+    dask_s = sum(r["dask_compute_s"] for r in per_round)
+    return {"study": definition.name, "run_kind": definition.run_kind, "n_runs": n,
+            "factors": dict(definition.describe()["factors"]), "seeds": list(definition.seeds),
+            "warm_up_runs": len(warm), "workers": n_workers, "threads_per_worker": 1, "cores": os.cpu_count(),
+            "rounds": per_round, "serial_runs_per_s": rounds * n / serial_s, "dask_runs_per_s": rounds * n / dask_s,
+            "speedup": serial_s / dask_s, "cluster_start_s": start_s, "cluster_warm_up_s": warm_s,
+            "dask_end_to_end_runs_per_s": n / (start_s + warm_s + per_round[0]["dask_compute_s"]),
+            "failed_runs": sum(not r["success"] for r in serial_rows),
+            "identical_rows": all(r["identical_rows"] for r in per_round),
+            "load_average_start": load_start, "load_average_end": list(os.getloadavg())}
