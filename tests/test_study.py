@@ -353,3 +353,18 @@ def test_the_throughput_benchmark_compares_serial_and_dask_on_the_same_rows(coun
     assert out["n_runs"] == 6 and out["workers"] == 2 and out["identical_rows"] and out["failed_runs"] == 0
     assert out["speedup"] == out["rounds"][0]["serial_s"] / out["rounds"][0]["dask_compute_s"]
     assert counting_kind.calls() == 1 + 2 + 6 + 6                # warm-up here and on both workers, then both sides
+
+
+def test_without_bokeh_the_dashboard_is_said_to_be_unavailable(monkeypatch):
+    from quadlib.simulation.studies import engine
+
+    class Client:
+        dashboard_link = "http://127.0.0.1:8787/status"
+
+        def scheduler_info(self):
+            return {"services": {"dashboard": 8787}}
+
+    assert engine.dashboard_of(Client(), local=True) == Client.dashboard_link
+    monkeypatch.setattr(engine, "dashboard_available", lambda: False)
+    assert engine.dashboard_of(Client(), local=True).startswith("unavailable (bokeh is not installed")
+    assert engine.dashboard_of(Client(), local=False) == Client.dashboard_link   # the cluster's own business

@@ -112,12 +112,13 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None,
         cluster.close()
 
 
-def dashboard_of(client) -> str:
-    """The dashboard address of ``client``'s scheduler (its HTTP server), or why there is none."""
+def dashboard_of(client, local: bool) -> str:
+    """The dashboard address of ``client``'s scheduler, or why there is none.  A LocalCluster (``local``) has
+    a dashboard only where bokeh is installed; an existing cluster's scheduler decides for itself."""
+    if local and not dashboard_available():
+        return "unavailable (bokeh is not installed: pip install 'quadlib[dashboard]')"
     if "dashboard" in client.scheduler_info().get("services", {}):
         return client.dashboard_link
-    if not dashboard_available():
-        return "unavailable (bokeh is not installed: pip install 'quadlib[dashboard]')"
     return "unavailable (the scheduler serves no dashboard)"
 
 
@@ -195,7 +196,7 @@ def run_study(definition: StudyDefinition, output: str | Path | None = None, *, 
         todo = [r for r in runs if r.run_id not in stored]
         report.n_already_stored = len(runs) - len(todo)
         report.n_workers = len(c.scheduler_info().get("workers", {}))
-        report.dashboard = dashboard_of(c)
+        report.dashboard = dashboard_of(c, local=client is None and report.scheduler is None)
         log.info("study %s: %d runs to do (%d stored) on %s, %d workers; Dask dashboard: %s", definition.name,
                  len(todo), report.n_already_stored, report.scheduler or "a LocalCluster", report.n_workers,
                  report.dashboard)
