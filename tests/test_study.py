@@ -338,6 +338,24 @@ def test_the_same_study_runs_on_an_existing_cluster_given_by_address(tmp_path, c
         report = run_study(definition, tmp_path / "s", progress=False)
         assert report.scheduler == address and report.n_workers == 1 and report.complete
         assert read_rows(tmp_path / "s").num_rows == 6 and counting_kind.calls() == 6
+
+        # a run function from a module the worker lacks: the task fails there, it is no row of the study
+        (tmp_path / "only_here").mkdir()
+        (tmp_path / "only_here" / "quadlib_test_only_here.py").write_text(
+            "from quadlib.simulation.studies import RunOutput\n\n\ndef run(factors, seed, keep_series):\n"
+            "    return RunOutput(metrics={'value': 1.0})\n")
+        monkeypatch.syspath_prepend(str(tmp_path / "only_here"))
+        from quadlib_test_only_here import run as run_only_here
+        missing = register_run_kind(RunKind(name=f"missing-{uuid.uuid4().hex[:6]}", version="1", run=run_only_here,
+                                            factors=(FactorSpec("level", "int", 1, low=0, high=9),),
+                                            metrics=(MetricSpec("value"),)))
+        try:
+            lost = run_study(StudyDefinition("lost", missing.name, {"level": (1, 2)}), tmp_path / "lost",
+                             progress=False)
+        finally:
+            RUN_KINDS.pop(missing.name)
+        assert lost.n_lost == 2 and lost.n_executed == 0 and not lost.complete
+        assert not list((tmp_path / "lost" / ROWS).glob("part-*"))
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -368,3 +386,11 @@ def test_without_bokeh_the_dashboard_is_said_to_be_unavailable(monkeypatch):
     monkeypatch.setattr(engine, "dashboard_available", lambda: False)
     assert engine.dashboard_of(Client(), local=True).startswith("unavailable (bokeh is not installed")
     assert engine.dashboard_of(Client(), local=False) == Client.dashboard_link   # the cluster's own business
+
+
+def test_a_level_given_as_a_bare_value_or_a_bad_name_is_refused():
+    with pytest.raises(ValueError, match=r"factor 'controller': give its levels as a sequence \(e.g. \('pd',\)\)"):
+        StudyDefinition("x", "formation", {"controller": "pd"})
+    with pytest.raises(ValueError, match="StudyDefinition.name must be"):
+        StudyDefinition("../elsewhere", "formation", {})
+

@@ -18,6 +18,7 @@ import hashlib
 import itertools
 import json
 import logging
+import re
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -106,8 +107,9 @@ class StudyDefinition:
     description: str = ""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"StudyDefinition.name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", self.name):
+            raise ValueError(f"StudyDefinition.name must be a non-empty name of letters, digits, '_', '.', '-' "
+                             f"(it names the store's folder), got {self.name!r}")
         kind = get_run_kind(self.run_kind)
         if self.design not in DESIGNS:
             raise ValueError(f"StudyDefinition.design must be one of {DESIGNS}, got {self.design!r}")
@@ -124,6 +126,9 @@ class StudyDefinition:
                                      f"factor; give Levels")
                 spec = Range(factor.check(spec.low), factor.check(spec.high))
             else:
+                if isinstance(spec, (str, bytes)) or not (isinstance(spec, Levels) or hasattr(spec, "__iter__")):
+                    raise ValueError(f"factor {name!r}: give its levels as a sequence (e.g. ({spec!r},)) or a Range, "
+                                     f"got {spec!r}")
                 spec = spec if isinstance(spec, Levels) else Levels(spec)
                 if not spec.values:
                     raise ValueError(f"empty design: factor {name!r} has no levels")

@@ -227,10 +227,10 @@ def _collect(client, as_completed, definition, kind, todo, store, report, progre
     try:
         for future in as_completed(futures):
             received.add(future.key)
-            if future.status == "error":
-                report.n_lost += 1
-                log.warning("run %s lost by the cluster (not stored, retried by the next rerun): %r",
-                            future.key, future.exception())
+            if future.status != "finished":                 # the task itself failed: a worker died, a package
+                report.n_lost += 1                           # is missing there, the task was cancelled ...
+                log.warning("run %s lost by the cluster (%s; not stored, retried by the next rerun): %r", future.key,
+                            future.status, future.exception() if future.status == "error" else None)
             else:
                 record = future.result()
                 buffer.append(record)
