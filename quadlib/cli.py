@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
                             "else a LocalCluster with one worker per core)")
     study.add_argument("--output", type=Path, default=None, help="store folder (default results/studies/<study>)")
     study.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: cores)")
+    study.add_argument("--connect-timeout", type=float, default=None, metavar="SECONDS",
+                       help="how long to wait for an existing scheduler (default 5 s)")
     study.add_argument("--list", action="store_true", help="list the defined studies and exit")
     args = parser.parse_args(argv)
 
@@ -60,19 +62,23 @@ def _study(args) -> int:
     import logging
 
     from quadlib.simulation.studies import STUDIES, get_study, run_study
+    from quadlib.simulation.studies.engine import CONNECT_TIMEOUT_S
 
     if args.list or not args.name:
         for name, named in STUDIES.items():
             print(f"{name:20s} {len(named.full.runs()):5d} runs ({len(named.quick.runs())} quick)  {named.description}")
         return 0 if args.list else 2
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(message)s"))
-    logger = logging.getLogger("quadlib")
-    logger.addHandler(handler)
+    logger = logging.getLogger("quadlib")                # the study's progress messages, on stderr, once
+    if not any(getattr(h, "quadlib_cli", False) for h in logger.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        handler.quadlib_cli = True
+        logger.addHandler(handler)
     logger.setLevel(logging.INFO)
     try:
         report = run_study(get_study(args.name, quick=args.quick), args.output, scheduler=args.scheduler,
-                           n_workers=args.workers)
+                           n_workers=args.workers,
+                           connect_timeout=CONNECT_TIMEOUT_S if args.connect_timeout is None else args.connect_timeout)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

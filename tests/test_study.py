@@ -281,8 +281,11 @@ def test_cli_study_lists_and_reports_errors(capsys):
     assert cli_main(["study", "nope"]) == 1
     assert "unknown study 'nope'" in capsys.readouterr().err
     address = f"tcp://127.0.0.1:{_free_port()}"
-    assert cli_main(["study", "formation", "--quick", "--scheduler", address, "--output", "/nonexistent/x"]) == 1
-    assert f"cannot reach the Dask scheduler at '{address}'" in capsys.readouterr().err
+    assert cli_main(["study", "formation", "--quick", "--scheduler", address, "--connect-timeout", "1",
+                     "--output", "/nonexistent/x"]) == 1
+    assert f"cannot reach the Dask scheduler at '{address}' within 1 s" in capsys.readouterr().err
+    assert cli_main(["study", "formation", "--workers", "0", "--output", "/nonexistent/x"]) == 1
+    assert "n_workers must be an integer >= 1, got 0" in capsys.readouterr().err
 
 
 # --- designs -----------------------------------------------------------------------------------------------
