@@ -67,6 +67,8 @@ def _study(args) -> int:
     if args.list or not args.name:
         for name, named in STUDIES.items():
             print(f"{name:20s} {len(named.full.runs()):5d} runs ({len(named.quick.runs())} quick)  {named.description}")
+        if not args.list:
+            print("error: name a study (above), e.g. python -m quadlib study formation --quick", file=sys.stderr)
         return 0 if args.list else 2
     logger = logging.getLogger("quadlib")                # the study's progress messages, on stderr, once
     if not any(getattr(h, "quadlib_cli", False) for h in logger.handlers):

@@ -16,6 +16,8 @@ which prints tables and writes ``results/bench.json``.
 * :func:`benchmark_long_run` -- a 10-minute simulated PD formation flight with EKFs: no numerical blow-up,
   memory (resident set size before/after, peak).
 * :func:`benchmark_warm_start` -- iterations and solve times with and without the warm start (4.57)-(4.59).
+* :func:`benchmark_study` -- study throughput (runs/s): the same formation runs serially in this process and on
+  a 2-worker Dask LocalCluster (``python -m quadlib bench --only study`` updates only this section).
 
 All results are plain JSON-able dicts (no timestamps, no arrays).  Solve times are the wall time of
 ``NMPC.solve`` (the same measure for every backend: checks, warm start, solver, result); statistics exclude
