@@ -300,7 +300,8 @@ def _print_study(res: dict) -> None:
         print(f"\n(e) study throughput, {st['n_runs']} formation runs: serial {st['serial_runs_per_s']:.3f} runs/s, "
               f"LocalCluster({st['workers']}) {st['dask_runs_per_s']:.3f} runs/s = {st['speedup']:.2f}x "
               f"(target {st['target_speedup']}x: {'MET' if st['target_met'] else 'not met'}), identical rows "
-              f"{st['identical_rows']}, load {load[0]:.2f} -> {load[1]:.2f}")
+              f"{st['identical_rows']}, cores used {st['serial_cores_used']:.2f} vs {st['dask_cores_used']:.2f}, "
+              f"load {load[0]:.2f} -> {load[1]:.2f}")
     elif "error" in st:
         print(f"\nsection study FAILED: {st['error']}")
 

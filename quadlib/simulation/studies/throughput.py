@@ -6,14 +6,20 @@ warmed up first with the runs of ``warm_up`` (imports, CasADi code generation, t
 timing: serially in this process, on the cluster on EVERY worker.  The Dask time is
 :attr:`StudyReport.compute_s` (first submission to last result, Parquet writes included); the cluster's
 start-up and warm-up are reported apart, and in an end-to-end rate.  The rows of the two sides are compared
-(wall times aside): the same run function gives the same rows wherever it runs.  Other processes on the
-machine change both rates: the load averages are reported with the numbers.
+(wall times aside): the same run function gives the same rows wherever it runs.
+
+Other processes on the machine change both rates: the load averages are reported with the numbers, and so
+are the cores each side actually got (CPU seconds of this process, resp. of the workers, per wall second).
+With Linux's autogroup scheduling (``sched_autogroup``), the CPU is shared between SESSIONS: while other
+sessions keep the cores busy, the workers (in this session) share this session's slice and the speed-up
+stays near 1 whatever the worker count; measure on an otherwise idle machine.
 """
 from __future__ import annotations
 
 import os
 import tempfile
 import time
+from pathlib import Path
 
 from quadlib.core.validate import positive_int
 from quadlib.simulation.studies.design import StudyDefinition
@@ -55,25 +61,43 @@ def measure_throughput(definition: StudyDefinition, warm_up: StudyDefinition | N
         client.run(_execute_all, kind, warm)
         warm_s = time.perf_counter() - t0 - start_s
         for _ in range(rounds):
-            t1 = time.perf_counter()
+            t1, cpu1 = time.perf_counter(), time.process_time()
             serial_rows = [execute_run(kind, p.run_id, p.factors, p.seed, False).row for p in runs]
-            serial_s = time.perf_counter() - t1
+            serial_s, serial_cpu_s = time.perf_counter() - t1, time.process_time() - cpu1
+            cpu_before = client.run(time.process_time)
             with tempfile.TemporaryDirectory(prefix="quadlib-study-bench-") as tmp:
                 report = run_study(definition, tmp, client=client, progress=False)
                 dask_rows = read_rows(tmp).to_pylist()
+            cpu_after = client.run(time.process_time)
+            dask_cpu_s = sum(cpu_after[w] - cpu_before[w] for w in cpu_before if w in cpu_after)
             per_round.append({"serial_s": serial_s, "dask_compute_s": report.compute_s,
                               "speedup": serial_s / report.compute_s, "load_average_1min": os.getloadavg()[0],
+                              "serial_cores_used": serial_cpu_s / serial_s,
+                              "dask_cores_used": dask_cpu_s / report.compute_s,
                               "mean_run_wall_s_serial": sum(r["wall_time_s"] for r in serial_rows) / n,
                               "mean_run_wall_s_dask": sum(r["wall_time_s"] for r in dask_rows) / n,
                               "identical_rows": _comparable(serial_rows) == _comparable(dask_rows)})
     serial_s = sum(r["serial_s"] for r in per_round)
+    cores = {side: sum(r[f"{side}_cores_used"] for r in per_round) / rounds for side in ("serial", "dask")}
     dask_s = sum(r["dask_compute_s"] for r in per_round)
     return {"study": definition.name, "run_kind": definition.run_kind, "n_runs": n,
             "factors": dict(definition.describe()["factors"]), "seeds": list(definition.seeds),
             "warm_up_runs": len(warm), "workers": n_workers, "threads_per_worker": 1, "cores": os.cpu_count(),
             "rounds": per_round, "serial_runs_per_s": rounds * n / serial_s, "dask_runs_per_s": rounds * n / dask_s,
-            "speedup": serial_s / dask_s, "cluster_start_s": start_s, "cluster_warm_up_s": warm_s,
+            "speedup": serial_s / dask_s, "serial_cores_used": cores["serial"], "dask_cores_used": cores["dask"],
+            "cluster_start_s": start_s, "cluster_warm_up_s": warm_s,
             "dask_end_to_end_runs_per_s": n / (start_s + warm_s + per_round[0]["dask_compute_s"]),
             "failed_runs": sum(not r["success"] for r in serial_rows),
             "identical_rows": all(r["identical_rows"] for r in per_round),
-            "load_average_start": load_start, "load_average_end": list(os.getloadavg())}
+            "load_average_start": load_start, "load_average_end": list(os.getloadavg()),
+            "sched_autogroup": _autogroup()}
+
+
+def _autogroup() -> str | None:
+    """Whether Linux shares the CPU between sessions (autogroups) rather than processes: then processes of
+    other sessions bound what extra worker processes can gain (``None`` where the file is missing)."""
+    try:
+        enabled = Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+        return Path("/proc/self/autogroup").read_text().split()[0] if enabled else "disabled"
+    except OSError:
+        return None
