@@ -382,7 +382,7 @@ def test_without_bokeh_the_dashboard_is_said_to_be_unavailable(monkeypatch):
     class Client:
         dashboard_link = "http://127.0.0.1:8787/status"
 
-        def scheduler_info(self):
+        def scheduler_info(self, n_workers=-1):
             return {"services": {"dashboard": 8787}}
 
     assert engine.dashboard_of(Client(), local=True) == Client.dashboard_link

@@ -117,7 +117,7 @@ def dashboard_of(client, local: bool) -> str:
     a dashboard only where bokeh is installed; an existing cluster's scheduler decides for itself."""
     if local and not dashboard_available():
         return "unavailable (bokeh is not installed: pip install 'quadlib[dashboard]')"
-    if "dashboard" in client.scheduler_info().get("services", {}):
+    if "dashboard" in client.scheduler_info(n_workers=1).get("services", {}):
         return client.dashboard_link
     return "unavailable (the scheduler serves no dashboard)"
 
@@ -195,7 +195,7 @@ def run_study(definition: StudyDefinition, output: str | Path | None = None, *, 
         stored = store.stored_run_ids()
         todo = [r for r in runs if r.run_id not in stored]
         report.n_already_stored = len(runs) - len(todo)
-        report.n_workers = len(c.scheduler_info().get("workers", {}))
+        report.n_workers = len(c.nthreads())
         report.dashboard = dashboard_of(c, local=client is None and report.scheduler is None)
         log.info("study %s: %d runs to do (%d stored) on %s, %d workers; Dask dashboard: %s", definition.name,
                  len(todo), report.n_already_stored, report.scheduler or "a LocalCluster", report.n_workers,
