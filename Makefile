@@ -4,7 +4,12 @@ PYTHON ?= python3.11
 VENV ?= $(if $(filter python3.11,$(PYTHON)),.venv,.venv-$(notdir $(PYTHON)))
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-export MPLBACKEND := Agg
+# The notebooks' Jupyter kernel, registered inside the venv (its environment selects matplotlib's inline
+# backend, so figures display in JupyterLab and in the reports; nothing here exports MPLBACKEND).
+KERNEL_SPEC := $(VENV)/share/jupyter/kernels/quadlib/kernel.json
+# `make lab ARGS="--no-browser --port 8899"`; as root JupyterLab also needs --allow-root.
+ARGS ?=
+LAB_ROOT_FLAG := $(if $(filter 0,$(shell id -u)),--allow-root,)
 export OMP_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS ?= 1
 
@@ -18,22 +23,25 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-venv: $(STAMP)
+$(KERNEL_SPEC): $(STAMP)
+	$(PY) -m quadlib kernel
 
-reproduce: $(STAMP)  ## execute every notebook (full mode): figures/, results/, reports/*.html
+venv: $(STAMP) $(KERNEL_SPEC)
+
+reproduce: venv  ## execute every notebook (full mode): figures/, results/, reports/*.html
 	$(PY) -m quadlib reproduce
 
-test: $(STAMP)  ## the whole test suite, notebook smoke tests included
+test: venv  ## the whole test suite, notebook smoke tests and the real-browser test included
 	$(PY) -m pytest
 
-smoke: $(STAMP)  ## every notebook in quick mode (outputs under reports/quick/)
+smoke: venv  ## every notebook in quick mode (outputs under reports/quick/)
 	$(PY) -m quadlib reproduce --quick
 
 bench: $(STAMP)  ## NMPC backends and GA speed (results/bench.json)
 	$(PY) -m quadlib bench
 
-lab: $(STAMP)  ## JupyterLab on the notebooks
-	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
+lab: venv  ## JupyterLab on the notebooks (kernel `quadlib`); extra options in ARGS
+	$(VENV)/bin/jupyter lab --notebook-dir=notebooks --KernelManager.transport=ipc $(LAB_ROOT_FLAG) $(ARGS)
 
 clean-reports:
 	rm -rf reports

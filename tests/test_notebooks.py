@@ -21,14 +21,6 @@ def test_notebooks_are_committed_clean():
         assert all(not c.get("outputs") for c in code), f"{spec.name} committed with outputs"
 
 
-@pytest.fixture(scope="session")
-def quick_run(tmp_path_factory):
-    """Execute every notebook once in quick mode into a temporary output root (shared by the tests)."""
-    root = tmp_path_factory.mktemp("quick")
-    index = reproduce(quick=True, output_root=root, reports_dir=root / "reports", verbose=False)
-    return root, index
-
-
 @pytest.mark.notebook
 @pytest.mark.parametrize("spec", NOTEBOOKS, ids=[nb.name for nb in NOTEBOOKS])
 def test_notebook_quick_mode_outputs(quick_run, spec):

@@ -29,7 +29,8 @@ class NotebookContext:
 def setup(QUICK, SEED, T_FINAL, OUTPUT_ROOT=None) -> NotebookContext:  # noqa: N803 (papermill names)
     """Validate the papermill parameters and prepare the output folders.
 
-    ``OUTPUT_ROOT`` None (default) writes to the repository's ``figures/`` and ``results/``.
+    ``OUTPUT_ROOT`` None (default) writes to the repository's ``figures/`` and ``results/``; a relative
+    folder is relative to the kernel's working directory (``quadlib reproduce`` always passes an absolute one).
     """
     if not isinstance(QUICK, bool):
         raise ValueError(f"QUICK must be True or False, got {QUICK!r}")
@@ -37,7 +38,9 @@ def setup(QUICK, SEED, T_FINAL, OUTPUT_ROOT=None) -> NotebookContext:  # noqa: N
         raise ValueError(f"SEED must be a non-negative integer, got {SEED!r}")
     if isinstance(T_FINAL, bool) or not isinstance(T_FINAL, (int, float)) or not np.isfinite(T_FINAL) or T_FINAL <= 0:
         raise ValueError(f"T_FINAL must be a positive number of seconds, got {T_FINAL!r}")
-    root = Path(OUTPUT_ROOT) if OUTPUT_ROOT not in (None, "") else REPO_ROOT
+    if OUTPUT_ROOT is not None and not isinstance(OUTPUT_ROOT, (str, Path)):
+        raise ValueError(f"OUTPUT_ROOT must be a folder path (text) or None, got {OUTPUT_ROOT!r}")
+    root = Path(OUTPUT_ROOT).expanduser().absolute() if OUTPUT_ROOT not in (None, "") else REPO_ROOT
     figures, results = root / "figures", root / "results"
     figures.mkdir(parents=True, exist_ok=True)
     results.mkdir(parents=True, exist_ok=True)

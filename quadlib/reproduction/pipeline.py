@@ -1,26 +1,32 @@
-"""Notebook pipeline: execute the numbered notebooks with papermill, convert them to HTML, index them.
+"""Notebook pipeline: execute the numbered notebooks with papermill, convert them to offline HTML, index them.
 
 ``python -m quadlib reproduce`` (what ``make reproduce`` runs) executes every notebook in full mode; the
 figures go to ``figures/``, the tables to ``results/``, executed notebooks and their HTML to ``reports/``.
 ``--quick`` runs the same notebooks in quick mode and, unless told otherwise, writes everything under
 ``reports/quick/`` so that a smoke run never overwrites the committed full-mode figures and tables.
+Relative folders are taken relative to the caller's working directory.
 
-Results are never half-written: the notebooks write into a staging copy of ``figures/`` and ``results/``
-(``<reports>/.staging``), and only when every notebook has succeeded are the staged files moved into place
-(one atomic rename per file).  An interrupted or failing run leaves the previous figures and tables intact;
-the next run starts a fresh staging copy.
+Results are never half-written (:mod:`quadlib.reproduction.publish`): one run at a time per output folder,
+the notebooks write into a private staging copy of ``figures/`` and ``results/``, and only when every notebook
+has succeeded are the staged files moved into place.  The executed notebooks and reports show the final paths.
+Kernels are the venv's ``quadlib`` kernel (:mod:`quadlib.reproduction.kernel`); the HTML is made by
+:mod:`quadlib.reproduction.offline_html`, the index by :mod:`quadlib.reproduction.index_page`.
 """
 from __future__ import annotations
 
-import html
-import os
-import shutil
+import logging
+import sys
 import time
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 
-from quadlib.core.io import atomic_write_text
 from quadlib.core.paths import NOTEBOOKS_DIR, REPO_ROOT, REPORTS_DIR
+from quadlib.reproduction import index_page, publish
+from quadlib.reproduction.kernel import KERNEL_NAME, ensure_kernel, pipeline_kernel_manager
+from quadlib.reproduction.offline_html import to_html
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,8 @@ NOTEBOOKS = (
 #: Seconds a single cell may run before the execution fails (a hung cell must not hang CI).
 CELL_TIMEOUT_FULL = 3600
 CELL_TIMEOUT_QUICK = 300
+#: Per-notebook kernel logs (what ipykernel writes to its own standard error), inside the reports folder.
+KERNEL_LOGS = "logs"
 
 
 class NotebookExecutionError(RuntimeError):
@@ -74,6 +82,22 @@ class NotebookExecutionError(RuntimeError):
 def available_notebooks() -> list[NotebookSpec]:
     """The numbered notebooks that exist in ``notebooks/``, in order."""
     return [nb for nb in NOTEBOOKS if (NOTEBOOKS_DIR / f"{nb.name}.ipynb").exists()]
+
+
+def select_notebooks(only: list[str] | None) -> list[NotebookSpec]:
+    """The notebooks named in ``only`` (names or two-digit prefixes), or all; ``ValueError`` for an unknown one."""
+    specs = available_notebooks()
+    if not only:
+        return specs
+    known = {nb.name: nb for nb in specs}
+    by_prefix = {nb.name[:2]: nb for nb in specs}
+    chosen = []
+    for key in only:
+        nb = known.get(key) or by_prefix.get(key)
+        if nb is None:
+            raise ValueError(f"unknown notebook {key!r}; available: {sorted(known)} (or their numbers 01, 02, ...)")
+        chosen.append(nb)
+    return chosen
 
 
 def check_parameters(notebook: Path, parameters: dict) -> None:
@@ -87,113 +111,134 @@ def check_parameters(notebook: Path, parameters: dict) -> None:
                          f"its parameters cell declares {sorted(declared)}")
 
 
-def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: int) -> Path:
-    """Execute ``notebooks/<name>.ipynb`` with papermill into ``reports_dir/<name>.ipynb``."""
+def kernel_log(reports_dir: Path, name: str) -> Path:
+    """Where the kernel running notebook ``name`` logs (ipykernel's own messages, not the cells' output)."""
+    return Path(reports_dir) / KERNEL_LOGS / f"{name}.kernel.log"
+
+
+def run_notebook(source: Path, target: Path, parameters: dict, timeout: int, log: Path,
+                 progress_bar: bool = False) -> Path:
+    """Execute the notebook ``source`` with papermill on the venv's ``quadlib`` kernel into ``target``.
+
+    The kernel's own log goes to ``log`` (removed when empty); a failing cell raises
+    :class:`NotebookExecutionError` naming the notebook and the cell.
+    """
     import papermill
     from papermill.exceptions import PapermillExecutionError
 
+    ensure_kernel()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    log.write_bytes(b"")
+    try:
+        papermill.execute_notebook(
+            str(source), str(target), parameters=parameters, kernel_name=KERNEL_NAME, cwd=str(source.parent),
+            execution_timeout=timeout, log_output=False, request_save_on_cell_execute=False,
+            progress_bar={"desc": f"{source.stem} (cells)", "leave": False} if progress_bar else False,
+            kernel_manager_class=pipeline_kernel_manager(log))
+    except PapermillExecutionError as exc:
+        where = f"; the kernel's log: {log}" if log.stat().st_size else ""
+        raise NotebookExecutionError(
+            f"notebook {source.stem}: cell {exc.cell_index} (execution count {exc.exec_count}) failed with "
+            f"{exc.ename}: {exc.evalue}{where}") from None
+    finally:
+        if log.exists() and not log.stat().st_size:
+            log.unlink()
+        if log.parent.is_dir() and not any(log.parent.iterdir()):
+            log.parent.rmdir()
+    return target
+
+
+def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: int,
+                     progress_bar: bool = False) -> Path:
+    """Execute ``notebooks/<name>.ipynb`` (parameters checked first) into ``reports_dir/<name>.ipynb``."""
     source = NOTEBOOKS_DIR / f"{name}.ipynb"
     if not source.exists():
         raise ValueError(f"no notebook named {name!r}; available: {[nb.name for nb in available_notebooks()]}")
     check_parameters(source, parameters)
-    reports_dir.mkdir(parents=True, exist_ok=True)
-    target = reports_dir / f"{name}.ipynb"
-    try:
-        papermill.execute_notebook(str(source), str(target), parameters=parameters, kernel_name="python3",
-                                   cwd=str(NOTEBOOKS_DIR), execution_timeout=timeout, progress_bar=False,
-                                   log_output=False, request_save_on_cell_execute=False)
-    except PapermillExecutionError as exc:
-        raise NotebookExecutionError(
-            f"notebook {name}: cell {exc.cell_index} (execution count {exc.exec_count}) failed with "
-            f"{exc.ename}: {exc.evalue}") from None
-    return target
+    return run_notebook(source, Path(reports_dir) / f"{name}.ipynb", parameters, timeout,
+                        kernel_log(reports_dir, name), progress_bar=progress_bar)
 
 
-def to_html(executed: Path) -> Path:
-    """Convert an executed notebook to a self-contained HTML file (images embedded)."""
+def show_final_paths(executed: Path, staging: Path, output_root: Path) -> None:
+    """Rewrite the staging folder's path to ``output_root`` in the executed notebook (sources and outputs):
+    the files it names are there once the run is published."""
     import nbformat
-    from nbconvert import HTMLExporter
 
+    old, new = str(staging), str(output_root)
     nb = nbformat.read(str(executed), as_version=4)
-    body, _ = HTMLExporter(embed_images=True).from_notebook_node(nb)
-    return atomic_write_text(executed.with_suffix(".html"), body)
+
+    def fix(value):
+        if isinstance(value, str):
+            return value.replace(old, new)
+        if isinstance(value, list):
+            return [fix(v) for v in value]
+        if isinstance(value, dict):
+            return {k: fix(v) for k, v in value.items()}
+        return value
+
+    for cell in nb.cells:
+        cell.source = fix(cell.source)
+        if "outputs" in cell:
+            cell.outputs = nbformat.from_dict(fix(cell.outputs))
+    nbformat.write(nb, str(executed))
 
 
-def write_index(reports_dir: Path, entries: list[tuple[NotebookSpec, float]], quick: bool) -> Path:
-    """``reports_dir/index.html`` linking every notebook report with its one-line summary."""
-    mode = "quick (smoke) mode" if quick else "full mode"
-    items = "\n".join(
-        f'<li><a href="{html.escape(nb.name)}.html">{html.escape(nb.name)}</a> &mdash; '
-        f"{html.escape(nb.summary)}</li>" for nb, _ in entries)
-    text = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>quadlib reports</title></head><body>"
-            f"<h1>quadlib: reproduction reports</h1><p>Executed notebooks, {mode}.</p><ul>\n{items}\n</ul>"
-            f"<p>Tables: <code>results/</code>; figures: <code>figures/</code>; "
-            f"the side-by-side comparison with the thesis: <code>results/reproduction.md</code>.</p>"
-            f"</body></html>\n")
-    return atomic_write_text(reports_dir / "index.html", text)
+def resolve_folders(quick: bool, output_root: Path | str | None, reports_dir: Path | str | None) -> tuple[Path, Path]:
+    """Absolute output root and reports folder (relative ones are relative to the current working directory)."""
+    if output_root is None:
+        output_root = REPORTS_DIR / "quick" if quick else REPO_ROOT
+    output_root = Path(output_root).expanduser().absolute()
+    if reports_dir is None:
+        reports_dir = output_root / "reports" if quick else REPORTS_DIR
+    return Path(output_root).resolve(), Path(reports_dir).expanduser().absolute().resolve()
 
 
-def reproduce(quick: bool = False, only: list[str] | None = None, output_root: Path | None = None,
-              reports_dir: Path | None = None, extra_parameters: dict | None = None, verbose: bool = True) -> Path:
-    """Execute the notebooks (all, or those in ``only``), write HTML reports and the index; return the index."""
-    if quick:
-        output_root = Path(output_root) if output_root is not None else REPORTS_DIR / "quick"
-        reports_dir = Path(reports_dir) if reports_dir is not None else output_root / "reports"
-    else:
-        output_root = Path(output_root) if output_root is not None else REPO_ROOT
-        reports_dir = Path(reports_dir) if reports_dir is not None else REPORTS_DIR
-    specs = available_notebooks()
-    if only:
-        known = {nb.name: nb for nb in specs}
-        by_prefix = {nb.name[:2]: nb for nb in specs}
-        chosen = []
-        for key in only:
-            nb = known.get(key) or by_prefix.get(key)
-            if nb is None:
-                raise ValueError(f"unknown notebook {key!r}; available: {sorted(known)}")
-            chosen.append(nb)
-        specs = chosen
-    staging = _start_staging(output_root, reports_dir / ".staging")
-    params = {"QUICK": quick, "OUTPUT_ROOT": str(staging)}
+def reproduce(quick: bool = False, only: list[str] | None = None, output_root: Path | str | None = None,
+              reports_dir: Path | str | None = None, extra_parameters: dict | None = None,
+              verbose: bool = True) -> Path:
+    """Execute the notebooks (all, or those in ``only``), write HTML reports and the index; return the index.
+
+    Progress goes to this module's logger (one line per notebook); ``verbose`` adds papermill's per-cell
+    progress bar when standard error is a terminal.
+    """
+    output_root, reports_dir = resolve_folders(quick, output_root, reports_dir)
+    specs = select_notebooks(only)
+    params = {"QUICK": quick, "OUTPUT_ROOT": "<staging>"}
     params.update(extra_parameters or {})
+    for nb in specs:  # every notebook's parameters are checked before the first one runs
+        check_parameters(NOTEBOOKS_DIR / f"{nb.name}.ipynb", params)
+    ensure_kernel()
     timeout = CELL_TIMEOUT_QUICK if quick else CELL_TIMEOUT_FULL
-    done = []
-    for nb in specs:
-        t0 = time.perf_counter()
-        if verbose:
-            print(f"[reproduce] {nb.name} ...", flush=True)
-        executed = execute_notebook(nb.name, params, reports_dir, timeout)
-        to_html(executed)
-        elapsed = time.perf_counter() - t0
-        done.append((nb, elapsed))
-        if verbose:
-            print(f"[reproduce] {nb.name} done in {elapsed:.1f} s", flush=True)
-    _commit_staging(staging, output_root)
-    return write_index(reports_dir, done, quick)
-
-
-OUTPUT_FOLDERS = ("figures", "results")
-
-
-def _start_staging(output_root: Path, staging: Path) -> Path:
-    """A fresh copy of ``output_root``'s figures/ and results/ for the notebooks to write into."""
-    if staging.exists():
-        shutil.rmtree(staging)
-    for folder in OUTPUT_FOLDERS:
-        src = Path(output_root) / folder
-        if src.exists():
-            shutil.copytree(src, staging / folder)
-        else:
-            (staging / folder).mkdir(parents=True)
-    return staging
-
-
-def _commit_staging(staging: Path, output_root: Path) -> None:
-    """Move every staged file into ``output_root`` (atomic rename per file), then drop the staging copy."""
-    for folder in OUTPUT_FOLDERS:
-        for src in sorted((staging / folder).rglob("*")):
-            if src.is_file():
-                dst = Path(output_root) / src.relative_to(staging)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(src, dst)
-    shutil.rmtree(staging)
+    progress_bar = verbose and sys.stderr.isatty()
+    with publish.exclusive(output_root, reports_dir):
+        for folder in publish.OUTPUT_FOLDERS:
+            publish.check_writable(output_root / folder, f"the {folder} folder")
+        publish.check_writable(reports_dir, "the reports folder")
+        staging = publish.start_staging(output_root, reports_dir)
+        params["OUTPUT_ROOT"] = str(staging)
+        entries = {}
+        try:
+            for i, nb in enumerate(specs, start=1):
+                logger.info("%d/%d %s: running (%s mode)", i, len(specs), nb.name, "quick" if quick else "full")
+                t0 = time.perf_counter()
+                before = publish.snapshot(staging)
+                executed = execute_notebook(nb.name, params, reports_dir, timeout, progress_bar=progress_bar)
+                written = publish.written_between(before, publish.snapshot(staging))
+                show_final_paths(executed, staging, output_root)
+                to_html(executed)
+                seconds = time.perf_counter() - t0
+                figures = [p for p in written if p.startswith("figures/")]
+                results = [p for p in written if p.startswith("results/")]
+                entries[nb.name] = {"figures": figures, "results": results, "seconds": round(seconds, 1),
+                                    "quick": quick,
+                                    "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+                logger.info("%d/%d %s: done in %.1f s (%d figure files, %d results files)", i, len(specs),
+                            nb.name, seconds, len(figures), len(results))
+            publish.publish(staging, output_root)
+        finally:
+            publish.discard_staging(staging)
+        index_page.record_runs(reports_dir, entries)
+        index = index_page.write_index(reports_dir, output_root / "figures", available_notebooks())
+        publish.make_world_readable(reports_dir)
+    return index
