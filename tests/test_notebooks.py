@@ -4,6 +4,8 @@ import json
 import pytest
 
 from quadlib.core.paths import NOTEBOOKS_DIR
+from quadlib.reproduction.index_page import read_manifest
+from quadlib.reproduction.offline_html import MATHJAX_CONFIG, MATHJAX_DIRNAME, external_loads, mathjax_configs_requested
 from quadlib.reproduction.pipeline import available_notebooks, check_parameters, execute_notebook, reproduce
 
 NOTEBOOKS = available_notebooks()
@@ -34,7 +36,41 @@ def test_notebook_quick_mode_outputs(quick_run, spec):
         if res.endswith(".json"):
             json.loads(path.read_text())
     html = root / "reports" / f"{spec.name}.html"
-    assert html.exists() and "data:image/png;base64" in html.read_text()
+    text = html.read_text()
+    # images in cell outputs, not anywhere in the page (nbconvert's CSS holds base64 PNGs of its own)
+    saved = [f for f in read_manifest(root / "reports")[spec.name]["figures"] if f.endswith(".png")]
+    assert len(output_images(text)) >= len(saved) >= len(spec.figures), (spec.name, saved)
+    assert external_loads(text) == [], spec.name
+    for noise in ("TqdmWarning", "IProgress not found", "KeyboardInterrupt", "running over TCP", ".staging-"):
+        assert noise not in text, (spec.name, noise)
+
+
+def output_images(page: str) -> list[str]:
+    """``src`` of every <img> inside a cell output of an nbconvert page."""
+    from bs4 import BeautifulSoup
+    soup = BeautifulSoup(page, "html.parser")
+    return [img.get("src", "") for img in soup.select(".jp-OutputArea-output img")
+            if img.get("src", "").startswith("data:image/")]
+
+
+@pytest.mark.notebook
+def test_every_file_the_run_writes_is_world_readable(quick_run):
+    root, _ = quick_run
+    files = [p for p in root.rglob("*") if p.is_file()]
+    assert len(files) > 100
+    wrong = sorted(f"{oct(p.stat().st_mode & 0o777)} {p.relative_to(root)}" for p in files
+                   if p.stat().st_mode & 0o777 != 0o644)
+    assert wrong == []
+
+
+@pytest.mark.notebook
+def test_reports_ask_mathjax_only_for_what_the_local_copy_holds(quick_run):
+    _, index = quick_run
+    for spec in NOTEBOOKS:
+        requested = mathjax_configs_requested((index.parent / f"{spec.name}.html").read_text())
+        assert requested == list(MATHJAX_CONFIG)
+        for name in requested:
+            assert (index.parent / MATHJAX_DIRNAME / "config" / f"{name}.js").is_file(), name
 
 
 @pytest.mark.notebook
@@ -91,7 +127,7 @@ def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypa
     previous = tmp_path / "results" / "table_4_2_model.json"
     previous.write_text('{"old": true}\n')
 
-    def fail_on_second(name, params, reports_dir, timeout):
+    def fail_on_second(name, params, reports_dir, timeout, progress_bar=False):
         # the first notebook writes into the staging folder, the second one "crashes"
         if name == "01_quadrotor_model":
             (pipeline.Path(params["OUTPUT_ROOT"]) / "results" / "table_4_2_model.json").write_text('{"new": true}\n')
@@ -110,4 +146,4 @@ def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypa
     monkeypatch.setattr(pipeline, "execute_notebook", fail_on_second)
     pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False)
     assert previous.read_text() == '{"new": true}\n'
-    assert not (tmp_path / "reports" / ".staging").exists()
+    assert not list((tmp_path / "reports").glob(".staging*"))

@@ -10,9 +10,13 @@ import base64
 import html
 import io
 import json
+import logging
+import re
 from pathlib import Path
 
 from quadlib.core.io import atomic_write_text
+
+logger = logging.getLogger(__name__)
 
 MANIFEST_NAME = "manifest.json"
 #: Largest thumbnail, in pixels (width, height).
@@ -47,6 +51,16 @@ def record_runs(reports_dir: str | Path, entries: dict[str, dict]) -> Path:
     return atomic_write_text(Path(reports_dir) / MANIFEST_NAME, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
+def _pngs(paths: list[str]) -> list[str]:
+    """The PNG files among ``paths`` (one per figure; vector copies are not counted again)."""
+    return [p for p in paths if p.endswith(".png")]
+
+
+def _natural(name: str) -> list:
+    """Sort key putting fig_5_4 before fig_5_10."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+
 def thumbnail_data_uri(png: Path) -> str:
     """A small PNG of ``png`` (128 colours) as a ``data:`` URI."""
     from PIL import Image
@@ -59,7 +73,7 @@ def thumbnail_data_uri(png: Path) -> str:
 
 
 def _entry_html(name: str, summary: str, expected_figures: tuple[str, ...], entry: dict | None,
-                reports_dir: Path, figures_dir: Path) -> str:
+                reports_dir: Path, output_root: Path) -> str:
     report = reports_dir / f"{name}.html"
     title = html.escape(name)
     if report.exists():
@@ -70,16 +84,22 @@ def _entry_html(name: str, summary: str, expected_figures: tuple[str, ...], entr
     if entry:
         mode = "quick (smoke) mode" if entry.get("quick") else "full mode"
         parts.append(f'<div class="run">Ran {html.escape(str(entry.get("finished", "")))} in {mode}, '
-                     f'{float(entry.get("seconds", 0.0)):.1f} s; {len(entry.get("figures", []))} figure(s), '
+                     f'{float(entry.get("seconds", 0.0)):.1f} s; {len(_pngs(entry.get("figures", [])))} figure(s), '
                      f'{len(entry.get("results", []))} results file(s).</div>')
-    figures = entry.get("figures") if entry else [f"figures/{f}" for f in expected_figures]
+    figures = _pngs(entry.get("figures", [])) if entry else [f"figures/{f}" for f in expected_figures]
     thumbs = []
-    for rel in figures:
-        png = figures_dir / Path(rel).name
-        if png.suffix != ".png" or not png.is_file():
+    for rel in sorted(figures, key=_natural):
+        png = output_root / rel  # "figures/...", as the pipeline recorded it
+        if not png.is_file():
             continue
         alt = html.escape(png.stem)
-        thumbs.append(f'<figure><a href="{html.escape(report.name)}"><img src="{thumbnail_data_uri(png)}" '
+        try:
+            uri = thumbnail_data_uri(png)
+        except (OSError, ValueError) as exc:  # a broken PNG is listed, not hidden, and does not stop the index
+            logger.warning("no thumbnail for %s: %s", png, exc)
+            thumbs.append(f'<figure class="missing">{alt}<br>(unreadable image)</figure>')
+            continue
+        thumbs.append(f'<figure><a href="{html.escape(report.name)}"><img src="{uri}" '
                       f'alt="{alt}" title="{alt}"></a><figcaption>{alt}</figcaption></figure>')
     if thumbs:
         parts.append(f'<div class="thumbnails">{"".join(thumbs)}</div>')
@@ -87,17 +107,17 @@ def _entry_html(name: str, summary: str, expected_figures: tuple[str, ...], entr
     return "".join(parts)
 
 
-def write_index(reports_dir: str | Path, figures_dir: str | Path, notebooks) -> Path:
+def write_index(reports_dir: str | Path, output_root: str | Path, notebooks) -> Path:
     """Write ``reports_dir/index.html`` listing every notebook in ``notebooks`` (``NotebookSpec``-like objects
     with ``name``, ``summary``, ``figures``), whether or not this run executed it."""
-    reports_dir, figures_dir = Path(reports_dir), Path(figures_dir)
+    reports_dir, output_root = Path(reports_dir), Path(output_root)
     manifest = read_manifest(reports_dir)
-    items = "\n".join(_entry_html(nb.name, nb.summary, nb.figures, manifest.get(nb.name), reports_dir, figures_dir)
+    items = "\n".join(_entry_html(nb.name, nb.summary, nb.figures, manifest.get(nb.name), reports_dir, output_root)
                       for nb in notebooks)
     text = (f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'><title>quadlib reports</title>"
             f"<style>{_STYLE}</style></head><body>\n<h1>quadlib: reproduction reports</h1>\n"
             f"<p>Every notebook executed, as a self-contained report that opens offline. Figures are in "
-            f"<code>{html.escape(str(figures_dir))}</code>, tables in "
-            f"<code>{html.escape(str(figures_dir.parent / 'results'))}</code>; the side-by-side comparison with "
+            f"<code>{html.escape(str(output_root / 'figures'))}</code>, tables in "
+            f"<code>{html.escape(str(output_root / 'results'))}</code>; the side-by-side comparison with "
             f"the thesis is <code>results/reproduction.md</code>.</p>\n<ul>\n{items}\n</ul>\n</body></html>\n")
     return atomic_write_text(reports_dir / "index.html", text)

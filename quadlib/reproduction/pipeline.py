@@ -239,6 +239,6 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
         finally:
             publish.discard_staging(staging)
         index_page.record_runs(reports_dir, entries)
-        index = index_page.write_index(reports_dir, output_root / "figures", available_notebooks())
+        index = index_page.write_index(reports_dir, output_root, available_notebooks())
         publish.make_world_readable(reports_dir)
     return index

@@ -52,13 +52,27 @@ class Row:
         return self.ours / self.thesis
 
 
+def read_results_file(results_dir: str | Path, name: str) -> dict[str, Any]:
+    """``results_dir/<name>.json`` as a dict; ``ValueError`` naming the file if it is empty, corrupt or not an
+    object (a truncated write, a hand edit): rerun the notebook that writes it."""
+    path = Path(results_dir) / f"{name}.json"
+    try:
+        data = read_json(results_dir, name)
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"results file {path} is not valid JSON ({exc}); rerun the notebook that writes it") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"results file {path} holds a JSON {type(data).__name__} ({str(data)[:40]!r}), not an "
+                         f"object of tables; rerun the notebook that writes it")
+    return data
+
+
 def load_results(results_dir: str | Path) -> dict[str, Any]:
     """All results files answering a reported.json key; missing ones are absent from the dict."""
     out = {}
     for key, name in COUNTERPARTS.items():
         path = Path(results_dir) / f"{name}.json"
         if path.exists():
-            out[key] = read_json(results_dir, name)
+            out[key] = read_results_file(results_dir, name)
     return out
 
 
@@ -76,17 +90,17 @@ def comparison_rows(results_dir: str | Path) -> list[Row]:
         for axis, cell in thesis[key].items():
             if axis == "ga":
                 if "min_cost_JG" in cell:
-                    mine = ours.get(key, {}).get("ga", {}).get("min_cost_JG")
+                    mine = _raw(ours, key, "ga", "min_cost_JG")
                     rows.append(Row(key, "GA", "J_G", "min_cost_JG", cell["min_cost_JG"], mine))
                 continue
             for gain in ("kP", "kD"):
-                mine = ours.get(key, {}).get(axis, {}).get(gain)
+                mine = _raw(ours, key, axis, gain)
                 rows.append(Row(key, axis, axis, gain, cell[gain], mine))
     for key in METRIC_TABLES:
         for controller, axes in thesis[key].items():
             for axis, metrics in axes.items():
                 for metric, value in metrics.items():
-                    mine = ours.get(key, {}).get(controller, {}).get(axis, {}).get(metric)
+                    mine = _raw(ours, key, controller, axis, metric)
                     rows.append(Row(key, controller, axis, metric, value, mine))
     return rows
 
@@ -109,16 +123,47 @@ class Claim:
         return {True: "PASS", False: "FAIL", None: "NOT EVALUATED"}[self.passed]
 
 
+def _raw(ours: dict, key: str, *path: str):
+    node = ours.get(key, {})
+    for part in path:
+        if not isinstance(node, dict):
+            return None
+        node = node.get(part)
+    return node
+
+
+def _number(value) -> float | None:
+    """A results value as a number ("inf"/"-inf" as stored by the results JSON); None if missing, NaN or not a
+    number: such a value makes its claim NOT EVALUATED, never FAIL."""
+    if value in ("inf", "-inf"):
+        return float(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        return None
+    return value
+
+
 def _metric(ours: dict, key: str, controller: str, axis: str, metric: str):
-    value = ours.get(key, {}).get(controller, {}).get(axis, {}).get(metric)
-    return math.inf if value == "inf" else value  # results JSON stores infinity as "inf"
+    return _number(_raw(ours, key, controller, axis, metric))
+
+
+def _why_not_evaluated(ours: dict, key: str, controller: str, axis: str, metric: str) -> str:
+    """Evidence for a NOT EVALUATED claim: which file and field, and what is wrong with it."""
+    value = _raw(ours, key, controller, axis, metric)
+    where = f"{COUNTERPARTS.get(key, key)}.json {controller}/{axis}/{metric}"
+    if value is None:
+        return f"{where} missing"
+    if isinstance(value, float) and math.isnan(value):
+        return f"{where} is NaN"
+    return f"{where} is {value!r}, not a number"
 
 
 def _cmp_claim(ours, claim, source, key, metric, better, worse, axes=("x", "y", "z"), analysis=""):
     """PASS if ours[key][better][axis][metric] < ours[key][worse][axis][metric] on every axis."""
     pairs = [(a, _metric(ours, key, better, a, metric), _metric(ours, key, worse, a, metric)) for a in axes]
     if any(b is None or w is None for _, b, w in pairs):
-        return Claim(claim, source, None, f"{key} missing", analysis)
+        why = [_why_not_evaluated(ours, key, who, a, metric) for a, b, w in pairs
+               for who, v in ((better, b), (worse, w)) if v is None]
+        return Claim(claim, source, None, "; ".join(why), analysis)
     ok = all(b < w for _, b, w in pairs)
     ev = "; ".join(f"{a}: {better} {fmt(b)} vs {worse} {fmt(w)}" for a, b, w in pairs)
     return Claim(claim, source, ok, ev, analysis if not ok else "")
@@ -134,7 +179,7 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
     extra = {}
     for name in ("nmpc_timing", "ekf_estimation", "formation_summary"):
         path = Path(results_dir) / f"{name}.json"
-        extra[name] = read_json(results_dir, name) if path.exists() else None
+        extra[name] = read_results_file(results_dir, name) if path.exists() else None
     a = analyses or {}
     comparisons = (
         ("NMPC's tracking error beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1",
@@ -159,7 +204,9 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
             vals = [(ax, _metric(ours, full_key, controller, ax, "error_pct"),
                      _metric(ours, ekf_key, controller, ax, "error_pct")) for ax in ("x", "y", "z")]
             if any(f is None or e is None for _, f, e in vals):
-                claims.append(Claim(text, source, None, "missing results", a.get(text, "")))
+                why = [_why_not_evaluated(ours, k, controller, ax, "error_pct") for ax, f, e in vals
+                       for k, v in ((full_key, f), (ekf_key, e)) if v is None]
+                claims.append(Claim(text, source, None, "; ".join(why), a.get(text, "")))
                 continue
             ok = all(e > f for _, f, e in vals)
             ev = "; ".join(f"{ax}: full {fmt(f)} vs EKF {fmt(e)}" for ax, f, e in vals)
@@ -169,7 +216,9 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
     pd_os = _metric(ours, "table_4_5_full_state", "PD", "psi", "overshoot_pct")
     nmpc_os = _metric(ours, "table_4_5_full_state", "NMPC", "psi", "overshoot_pct")
     if pd_os is None or nmpc_os is None:
-        claims.append(Claim(text, "Table 4.5", None, "missing results", a.get(text, "")))
+        why = [_why_not_evaluated(ours, "table_4_5_full_state", c, "psi", "overshoot_pct")
+               for c, v in (("PD", pd_os), ("NMPC", nmpc_os)) if v is None]
+        claims.append(Claim(text, "Table 4.5", None, "; ".join(why), a.get(text, "")))
     else:
         ok = pd_os < 0.5 and 0.5 <= nmpc_os <= 10.0
         claims.append(Claim(text, "Table 4.5", ok, f"PD {fmt(pd_os)} %, NMPC {fmt(nmpc_os)} %",
@@ -177,8 +226,10 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
     # formation converges to the V shape
     text = "The followers converge to the V shape (distance 2 sqrt 2 m)"
     fs = extra["formation_summary"]
-    if fs is None:
-        claims.append(Claim(text, "5.3, 5.4", None, "formation_summary missing", a.get(text, "")))
+    finals = _numbers(fs, "final_distance_m")
+    if finals is None:
+        claims.append(Claim(text, "5.3, 5.4", None, _why_no_numbers("formation_summary", fs, "final_distance_m"),
+                            a.get(text, "")))
     else:
         target = 2 * math.sqrt(2)
         finals = fs["final_distance_m"]
@@ -188,10 +239,11 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
     # computation: PD far cheaper than NMPC (the thesis's NMPC: IPOPT)
     text = "PD costs far less computation than NMPC (IPOPT, the thesis's solver)"
     tm = extra["nmpc_timing"]
-    if tm is None or "ipopt_median_ms" not in tm:
-        claims.append(Claim(text, "4.6.1", None, "nmpc_timing (with the IPOPT benchmark) missing", a.get(text, "")))
+    if _numbers(tm, "ipopt_median_ms") is None or _numbers(tm, "pd_step_median_ms") is None:
+        why = _why_no_numbers("nmpc_timing", tm, "ipopt_median_ms", "pd_step_median_ms")
+        claims.append(Claim(text, "4.6.1", None, f"{why} (the IPOPT benchmark)", a.get(text, "")))
     else:
-        ratio = tm["ipopt_median_ms"] / tm["pd_step_median_ms"]
+        ratio = _numbers(tm, "ipopt_median_ms")[0] / _numbers(tm, "pd_step_median_ms")[0]
         # wall times differ between runs: the evidence names the threshold only, so that the report stays
         # byte-identical across reruns; the measured values are in results/nmpc_timing.json
         claims.append(Claim(text, "4.6.1", ratio > 10,
@@ -201,14 +253,34 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
     # EKF accuracy
     text = "The EKF estimates are accurate (position RMS below the GPS noise)"
     ee = extra["ekf_estimation"]
-    if ee is None:
-        claims.append(Claim(text, "4.6.2", None, "ekf_estimation missing", a.get(text, "")))
+    if _numbers(ee, "position_rms_m") is None or _numbers(ee, "gps_sigma_m") is None:
+        claims.append(Claim(text, "4.6.2", None, _why_no_numbers("ekf_estimation", ee, "position_rms_m", "gps_sigma_m"),
+                            a.get(text, "")))
     else:
-        rms, gps = ee["position_rms_m"], ee["gps_sigma_m"]
-        ok = all(v < gps for v in _flatten(rms))
+        rms, gps = ee["position_rms_m"], max(_numbers(ee, "gps_sigma_m"))
+        ok = all(v < gps for v in _numbers(ee, "position_rms_m"))
         claims.append(Claim(text, "4.6.2", ok, f"position estimation RMS {rms} m vs GPS sigma {gps} m",
                             "" if ok else a.get(text, "")))
     return claims
+
+
+def _numbers(data: dict | None, field: str) -> list[float] | None:
+    """Every number under ``data[field]`` (nested lists/dicts), or None if missing, NaN or not numeric."""
+    if not isinstance(data, dict) or field not in data:
+        return None
+    try:
+        values = _flatten(data[field])
+    except (TypeError, ValueError):
+        return None
+    return values if values and not any(math.isnan(v) for v in values) else None
+
+
+def _why_no_numbers(name: str, data: dict | None, *fields: str) -> str:
+    if data is None:
+        return f"{name}.json missing"
+    bad = [f for f in fields if _numbers(data, f) is None]
+    return "; ".join(f"{name}.json {f} " + ("missing" if f not in data else f"is {data[f]!r}, not numbers")
+                     for f in bad)
 
 
 def _flatten(obj) -> list[float]:

@@ -7,6 +7,8 @@ thesis (X_hat_0 = X_0).
 """
 from __future__ import annotations
 
+import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -75,9 +77,13 @@ def cached_run(path: str | Path, meta_expected: dict, compute) -> Result:
     """
     path = Path(path)
     if path.exists():
-        result = Result.load(path)
-        if all(result.meta.get(k) == v for k, v in meta_expected.items()):
-            return result
+        try:
+            result = Result.load(path)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:  # truncated/corrupt: a miss
+            logging.getLogger(__name__).warning("cache %s is unreadable (%s); recomputing", path, exc)
+        else:
+            if all(result.meta.get(k) == v for k, v in meta_expected.items()):
+                return result
     result = compute()
     result.save(path)
     return result
