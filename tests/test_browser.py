@@ -145,8 +145,11 @@ def browser():
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=executable, headless=True,
-                                    args=["--host-resolver-rules=MAP * ~NOTFOUND", "--no-first-run"])
+        try:
+            browser = p.chromium.launch(executable_path=executable, headless=True,
+                                        args=["--host-resolver-rules=MAP * ~NOTFOUND", "--no-first-run"])
+        except Exception as exc:  # noqa: BLE001 (the reason is in the message)
+            pytest.fail(f"{executable} could not start headless: {str(exc).splitlines()[0]}")
         yield browser
         browser.close()
 
@@ -250,3 +253,45 @@ def test_report_in_a_real_browser(browser, quick_run, spec):
                               expect_math=_markdown_has_math(reports / f"{spec.name}.ipynb"),
                               expect_animation=spec.name.startswith("05"))
     assert problems == [], f"{spec.name}: {problems}"
+
+
+# --- what the report writer refuses, without a browser -----------------------------------------------------
+
+def test_external_loads_finds_every_kind_of_remote_fetch_and_ignores_links():
+    from quadlib.reproduction.offline_html import external_loads
+    page = """<html><head><script src="https://cdn.x/a.js"></script><link rel="stylesheet" href="//cdn.x/b.css">
+    <style>@import "https://fonts.x/c.css"; .a { background: url(http://x/d.png) }</style>
+    <script type="module">const m = await import("https://cdn.x/e.mjs");</script></head>
+    <body><img src="https://x/f.png"><a href="https://thesis.example/">a link is not a fetch</a>
+    <img src="data:image/png;base64,AAAA"><script src="mathjax/MathJax.js"></script></body></html>"""
+    found = " ".join(external_loads(page))
+    for fetched in ("a.js", "b.css", "c.css", "d.png", "e.mjs", "f.png"):
+        assert fetched in found, fetched
+    assert "thesis.example" not in found and "MathJax" not in found and "data:" not in found
+
+
+def test_a_report_that_would_load_from_the_network_is_not_written(tmp_path):
+    import nbformat
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell("x", outputs=[nbformat.v4.new_output(
+        "display_data", data={"text/html": '<script src="https://cdn.example.org/x.js"></script>'})])]
+    executed = tmp_path / "remote.ipynb"
+    nbformat.write(nb, str(executed))
+    with pytest.raises(RuntimeError, match="remote.html would load from the network.*cdn.example.org"):
+        to_html(executed)
+    assert not (tmp_path / "remote.html").exists()
+
+
+def test_saved_widgets_are_rendered_without_javascript():
+    import nbformat
+    from quadlib.reproduction.offline_html import WIDGET_STATE, WIDGET_VIEW, render_widgets_static
+    models = {"box": {"model_name": "HBoxModel", "state": {"children": ["IPY_MODEL_label", "IPY_MODEL_bar"]}},
+              "label": {"model_name": "HTMLModel", "state": {"value": "GA: 100%"}},
+              "bar": {"model_name": "FloatProgressModel", "state": {"value": 3.0, "max": 3.0, "min": 0.0}}}
+    nb = nbformat.v4.new_notebook(metadata={"widgets": {WIDGET_STATE: {"state": models}}})
+    nb.cells = [nbformat.v4.new_code_cell("x", outputs=[nbformat.v4.new_output(
+        "display_data", data={WIDGET_VIEW: {"model_id": "box"}, "text/plain": "0%"})])]
+    assert render_widgets_static(nb) == 1
+    data = nb.cells[0].outputs[0].data
+    assert WIDGET_VIEW not in data and "widgets" not in nb.metadata
+    assert "GA: 100%" in data["text/html"] and "<progress max='3.0' value='3.0'>" in data["text/html"]

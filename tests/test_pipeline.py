@@ -154,18 +154,21 @@ def world_traversable_tmp():
     shutil.rmtree(folder)
 
 
-def test_read_only_figures_folder_for_a_normal_user(world_traversable_tmp):
-    """A read-only ``figures/`` for an unprivileged user (root, who could write anywhere, runs the check in a
-    forked child that drops to ``nobody``): the error names the real folder, nothing runs, nothing is left."""
+@pytest.mark.parametrize("folder", ["figures", "results", "reports"])
+def test_read_only_output_folder_for_a_normal_user(world_traversable_tmp, folder):
+    """A read-only ``figures/``, ``results/`` or reports folder for an unprivileged user (root, who could write
+    anywhere, runs the command in a forked child that drops to ``nobody``): the error names the real folder,
+    nothing runs, figures/ and results/ are untouched, no staging is left."""
     root = world_traversable_tmp / "out"
     for folder in (root, root / "results", root / "reports", root / "figures"):
         folder.mkdir()
     (root / "figures" / "fig_4_6.png").write_bytes(b"old")
+    (root / "results" / "table.json").write_text("{}")
     as_nobody = os.geteuid() == 0
     if as_nobody:
         for folder in (root, root / "results", root / "reports", root / "figures"):
             os.chown(folder, 65534, 65534)
-    os.chmod(root / "figures", 0o555)
+    os.chmod(root / folder, 0o555)
     # import here what the run imports lazily: the child as nobody cannot read the root-only interpreter
     pipeline.check_parameters(pipeline.NOTEBOOKS_DIR / f"{NOTEBOOKS[0].name}.ipynb", {"QUICK": True})
     read_end, write_end = os.pipe()
@@ -187,9 +190,11 @@ def test_read_only_figures_folder_for_a_normal_user(world_traversable_tmp):
     with os.fdopen(read_end) as fh:
         message = fh.read()
     os.waitpid(pid, 0)
-    os.chmod(root / "figures", 0o755)
-    assert message.startswith(f"ValueError: the figures folder {root / 'figures'} is not writable (Permission denied)")
+    os.chmod(root / folder, 0o755)
+    assert message.startswith(f"ValueError: the {folder} folder {root / folder} is not writable (Permission denied)")
+    assert [p.name for p in (root / "figures").iterdir()] == ["fig_4_6.png"]
     assert (root / "figures" / "fig_4_6.png").read_bytes() == b"old"
+    assert [p.name for p in (root / "results").iterdir()] == ["table.json"]
     assert not list((root / "reports").glob(publish.STAGING_PREFIX + "*"))
 
 
