@@ -128,9 +128,10 @@ def test_a_run_killed_while_publishing_is_completed_by_the_next(tmp_path):
     assert (fresh / "results" / "b.json").is_file()
 
 
-def test_unwritable_figures_folder_is_named_and_nothing_is_left_behind(tmp_path):
+def test_unwritable_figures_folder_is_named_and_nothing_is_left_behind(tmp_path, monkeypatch):
     """``figures`` that cannot take a file (as a regular file here, as a read-only folder for a normal user in
     the next test): a clear error naming the real folder, results/ untouched, no staging left."""
+    monkeypatch.setattr(pipeline, "execute_notebook", fake_execute(lambda name: {"results/new.json": "{}"}))
     (tmp_path / "figures").write_text("not a folder")
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "old.json").write_text("{}")
@@ -160,14 +161,14 @@ def test_read_only_output_folder_for_a_normal_user(world_traversable_tmp, folder
     anywhere, runs the command in a forked child that drops to ``nobody``): the error names the real folder,
     nothing runs, figures/ and results/ are untouched, no staging is left."""
     root = world_traversable_tmp / "out"
-    for folder in (root, root / "results", root / "reports", root / "figures"):
-        folder.mkdir()
+    for path in (root, root / "results", root / "reports", root / "figures"):
+        path.mkdir()
     (root / "figures" / "fig_4_6.png").write_bytes(b"old")
     (root / "results" / "table.json").write_text("{}")
     as_nobody = os.geteuid() == 0
     if as_nobody:
-        for folder in (root, root / "results", root / "reports", root / "figures"):
-            os.chown(folder, 65534, 65534)
+        for path in (root, root / "results", root / "reports", root / "figures"):
+            os.chown(path, 65534, 65534)
     os.chmod(root / folder, 0o555)
     # import here what the run imports lazily: the child as nobody cannot read the root-only interpreter
     pipeline.check_parameters(pipeline.NOTEBOOKS_DIR / f"{NOTEBOOKS[0].name}.ipynb", {"QUICK": True})
