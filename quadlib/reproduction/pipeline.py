@@ -188,10 +188,10 @@ def resolve_folders(quick: bool, output_root: Path | str | None, reports_dir: Pa
     """Absolute output root and reports folder (relative ones are relative to the current working directory)."""
     if output_root is None:
         output_root = REPORTS_DIR / "quick" if quick else REPO_ROOT
-    output_root = Path(output_root).expanduser().absolute()
+    output_root = Path(output_root).expanduser().resolve()  # resolve() makes a relative path absolute from cwd
     if reports_dir is None:
         reports_dir = output_root / "reports" if quick else REPORTS_DIR
-    return Path(output_root).resolve(), Path(reports_dir).expanduser().absolute().resolve()
+    return output_root, Path(reports_dir).expanduser().resolve()
 
 
 def reproduce(quick: bool = False, only: list[str] | None = None, output_root: Path | str | None = None,
@@ -233,7 +233,7 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
                 entries[nb.name] = {"figures": figures, "results": results, "seconds": round(seconds, 1),
                                     "quick": quick,
                                     "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
-                logger.info("%d/%d %s: done in %.1f s (%d figure files, %d results files)", i, len(specs),
+                logger.info("%d/%d %s: done in %.1f s (wrote %d figure file(s), %d results file(s))", i, len(specs),
                             nb.name, seconds, len(figures), len(results))
             publish.publish(staging, output_root)
         finally:
