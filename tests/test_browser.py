@@ -295,3 +295,15 @@ def test_saved_widgets_are_rendered_without_javascript():
     data = nb.cells[0].outputs[0].data
     assert WIDGET_VIEW not in data and "widgets" not in nb.metadata
     assert "GA: 100%" in data["text/html"] and "<progress max='3.0' value='3.0'>" in data["text/html"]
+
+
+def test_saved_controls_keep_their_text_form():
+    import nbformat
+    from quadlib.reproduction.offline_html import WIDGET_STATE, WIDGET_VIEW, render_widgets_static
+    models = {"panel": {"model_name": "VBoxModel", "state": {"children": ["IPY_MODEL_n"]}},
+              "n": {"model_name": "IntSliderModel", "state": {"value": 20, "description": "N"}}}
+    nb = nbformat.v4.new_notebook(metadata={"widgets": {WIDGET_STATE: {"state": models}}})
+    nb.cells = [nbformat.v4.new_code_cell("x", outputs=[nbformat.v4.new_output(
+        "display_data", data={WIDGET_VIEW: {"model_id": "panel"}, "text/plain": "[NMPC explorer: interactive]"})])]
+    assert render_widgets_static(nb) == 0
+    assert nb.cells[0].outputs[0].data == {"text/plain": "[NMPC explorer: interactive]"}

@@ -77,18 +77,17 @@ def install_mathjax(reports_dir: str | Path) -> Path:
 # --- widgets saved with the notebook, as static HTML -----------------------------------------------------
 
 def _widget_html(model_id: str, models: dict, depth: int = 0) -> str | None:
-    """Static HTML for a saved widget model (containers, text, progress bars, value widgets), else None."""
+    """Static HTML for a saved widget tree made only of containers, text and progress bars (what tqdm shows),
+    else None: controls keep the output's text form, which says what they are."""
     model = models.get(model_id)
     if model is None or depth > 20:
         return None
     name, state = model.get("model_name", ""), model.get("state", {})
-    description = html.escape(str(state.get("description", "")))
-    if name in ("HBoxModel", "VBoxModel", "BoxModel", "GridBoxModel"):
-        parts = []
-        for child in state.get("children", []):
-            rendered = _widget_html(str(child).removeprefix("IPY_MODEL_"), models, depth + 1)
-            if rendered is not None:
-                parts.append(rendered)
+    if name in ("HBoxModel", "VBoxModel", "BoxModel"):
+        parts = [_widget_html(str(child).removeprefix("IPY_MODEL_"), models, depth + 1)
+                 for child in state.get("children", [])]
+        if not parts or any(part is None for part in parts):
+            return None
         css = "quadlib-widget-vbox" if name == "VBoxModel" else "quadlib-widget-box"
         return f'<div class="{css}">{"".join(parts)}</div>'
     if name in ("HTMLModel", "HTMLMathModel"):
@@ -97,18 +96,17 @@ def _widget_html(model_id: str, models: dict, depth: int = 0) -> str | None:
         return f"<span>{html.escape(str(state.get('value', '')))}</span>"
     if name in ("FloatProgressModel", "IntProgressModel"):
         lo, hi, value = state.get("min", 0), state.get("max", 100), state.get("value", 0)
-        return (f"<span>{description}</span><progress max='{float(hi) - float(lo)}' "
-                f"value='{float(value) - float(lo)}'></progress>")
-    if "value" in state and not isinstance(state["value"], (dict, list)):
-        return f"<span>{description} <b>{html.escape(str(state['value']))}</b></span>"
+        return (f"<span>{html.escape(str(state.get('description', '')))}</span><progress "
+                f"max='{float(hi) - float(lo)}' value='{float(value) - float(lo)}'></progress>")
     return None
 
 
 def render_widgets_static(nb) -> int:
-    """Replace every widget output by static HTML built from the notebook's saved widget state.
+    """Replace every widget output by static HTML built from the notebook's saved widget state (progress
+    bars), or else by the output's own text form.
 
     The widget state is removed from the notebook's metadata afterwards (it would otherwise make the
-    template load a widget manager from a CDN).  Returns the number of outputs rendered.
+    template load a widget manager from a CDN).  Returns the number of outputs rendered as HTML.
     """
     models = nb.metadata.get("widgets", {}).get(WIDGET_STATE, {}).get("state", {})
     rendered = 0
