@@ -73,7 +73,7 @@ def test_layout_sizes_and_stagewise_order(nmpc_short):
     all_idx = np.sort(np.concatenate([lay.x.ravel(), lay.u.ravel()]))
     assert np.array_equal(all_idx, np.arange(lay.n_w))
     assert np.all(lay.u[:, 0] == lay.x[:-1, -1] + 1) and np.all(lay.x[1:, 0] == lay.u[:, -1] + 1)
-    assert nmpc_short.lbw.shape == (lay.n_w,) and nmpc_short.lbg.shape == (lay.n_g,)
+    assert nmpc_short.ocp.lbw.shape == (lay.n_w,) and nmpc_short.ocp.lbg.shape == (lay.n_g,)
 
 
 @pytest.mark.parametrize("backend, integrator", [("ipopt", "euler"), ("ipopt", "rk4"), ("rti", "euler"),
@@ -139,7 +139,7 @@ def test_closed_loop_respects_input_bounds_and_records_predictions(reference):
     # the prediction starts at the state fed back, and the applied input is the plan's first control
     assert np.allclose(res.info["prediction"][:, 0], res.x[:-1], atol=1e-6)
     ctrl.reset()
-    assert ctrl.predictions == [] and ctrl.nmpc._plan_w is None
+    assert ctrl.predictions == [] and ctrl.nmpc.iterate is None
 
 
 @pytest.mark.parametrize("backend", ["ipopt", "fatrop", "rti"])
@@ -191,8 +191,8 @@ def test_rti_is_stable_and_tracks_close_to_ipopt(closed_loops, name):
     err = np.linalg.norm(rti.x[:, POSITION] - rti.x_ref[:, POSITION], axis=1)
     assert np.max(err) <= err[0] + 1e-9 and err[-1] < 0.6 * err[0]   # converging, not drifting away
     if name == "rti":                                   # the Riccati QP did every step, no general QP needed
-        assert nmpc.kernel is not None and nmpc.qp_stats["conic_fallbacks"] == 0
-        assert nmpc.qp_stats["riccati_solves"] >= 40
+        assert nmpc.backend.kernel is not None and nmpc.backend.stats["conic_fallbacks"] == 0
+        assert nmpc.backend.stats["riccati_solves"] >= 40
 
 
 def test_riccati_and_general_qp_give_the_same_rti_closed_loop(closed_loops):
@@ -208,9 +208,9 @@ def test_exact_backends_reproduce_the_ipopt_closed_loop(closed_loops, name):
     assert np.max(np.abs(r.u - ipopt.u)) < 1e-5
     assert np.max(r.info["iterations"][1:]) <= 5        # warm started: a few Newton / interior-point steps
     if name == "sqp":
-        assert nmpc.qp_stats["nlp_backups"] == 0 and nmpc.qp_stats["conic_fallbacks"] == 0
+        assert nmpc.backend.stats["nlp_backups"] == 0 and nmpc.backend.stats["conic_fallbacks"] == 0
     else:
-        assert nmpc.nlp_stats["warm_retries"] == 0
+        assert nmpc.backend.stats["warm_retries"] == 0
 
 
 def test_sqp_matches_ipopt_optimum_and_multipliers_at_n100(reference):
@@ -221,7 +221,7 @@ def test_sqp_matches_ipopt_optimum_and_multipliers_at_n100(reference):
     assert a.success and b.success and b.status == "QP solved (riccati)"
     assert np.max(np.abs(a.u - b.u)) <= 1e-5 and b.cost == pytest.approx(a.cost, rel=1e-7)
     # the Riccati costates are the NLP's multipliers of the dynamics (CasADi sign convention)
-    assert np.max(np.abs(sq._lam_g - ip._lam_g)) <= 1e-4 * (1 + np.max(np.abs(ip._lam_g)))
+    assert np.max(np.abs(sq.iterate.lam_g - ip.iterate.lam_g)) <= 1e-4 * (1 + np.max(np.abs(ip.iterate.lam_g)))
 
 
 def test_riccati_step_equals_a_general_qp_solver_with_active_input_bounds(reference):
@@ -234,17 +234,18 @@ def test_riccati_step_equals_a_general_qp_solver_with_active_input_bounds(refere
     p = nmpc.parameter_vector(x0, ref_horizon(reference, 0.0, N_SHORT))
     w = nmpc.cold_guess(x0)
     no_active = np.zeros((N_SHORT, N_INPUTS), np.int8)
-    ok, w_ric, active, costate, lam_x, n_qp, status, _ = nmpc._qp_step(w, p, no_active,
-                                                                         np.zeros((N_SHORT + 1, N_STATES)), False)
-    assert ok and status == "QP solved (riccati)" and n_qp > 1 and np.count_nonzero(active) > 0
+    lam_g0, lam_x0 = np.zeros(nmpc.layout.n_g), np.zeros(nmpc.layout.n_w)
+    ric = nmpc.backend.solver.qp_step(w, p, no_active, lam_g0, lam_x0, False)
+    assert ric.ok and ric.status == "QP solved (riccati)" and ric.qp_iterations > 1
+    assert np.count_nonzero(ric.active) > 0
     ref = NMPC(NMPCSettings(horizon=N_SHORT, backend="rti", rti_qp_solver="qrqp"))
-    ok2, w_qr, active_qr, costate_qr, lam_x_qr, *_ = ref._qp_step(w, p, no_active, np.zeros((N_SHORT + 1, N_STATES)),
-                                                                False)
-    assert ok2
-    assert np.max(np.abs(w_ric - w_qr)) < 1e-8
-    assert np.array_equal(active, active_qr)
+    qr = ref.backend.solver.qp_step(w, p, no_active, lam_g0, lam_x0, False)
+    assert qr.ok
+    assert np.max(np.abs(ric.w - qr.w)) < 1e-8
+    assert np.array_equal(ric.active, qr.active)
+    costate, costate_qr = nmpc.ocp.costates(ric.lam_g), ref.ocp.costates(qr.lam_g)
     assert np.max(np.abs(costate - costate_qr)) < 1e-6 * (1 + np.max(np.abs(costate_qr)))
-    assert np.max(np.abs(lam_x[nmpc.layout.u] - lam_x_qr[nmpc.layout.u])) < 1e-6
+    assert np.max(np.abs(ric.lam_x[nmpc.layout.u] - qr.lam_x[nmpc.layout.u])) < 1e-6
 
 
 def test_sqp_with_an_active_tilt_bound_is_solved_by_the_ipopt_backup(reference):
@@ -254,7 +255,7 @@ def test_sqp_with_an_active_tilt_bound_is_solved_by_the_ipopt_backup(reference):
     a = NMPC(NMPCSettings(horizon=N_SHORT, backend="ipopt")).solve(x0, xr)
     nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend="sqp"))
     b = nmpc.solve(x0, xr)
-    assert b.success and "ipopt backup" in b.status and nmpc.qp_stats["nlp_backups"] == 1
+    assert b.success and "ipopt backup" in b.status and nmpc.backend.stats["nlp_backups"] == 1
     assert np.max(np.abs(a.u - b.u)) < 1e-6
 
 
@@ -262,15 +263,15 @@ def test_compiled_and_virtual_machine_kernels_agree(reference):
     nmpc = NMPC(NMPCSettings(horizon=10, backend="sqp"))
     x0 = x0_chapter4()
     nmpc.solve(x0, ref_horizon(reference, 0.0, 10))
-    kernels = [RiccatiKernel(nmpc.f_d, Q_TABLE_4_4, (1.0,) * 4, np.zeros(4), 10, True, jit, "test_kernel")
-               for jit in (True, False)]
+    assert nmpc.settings.Q == Q_TABLE_4_4 and nmpc.settings.R == (1.0,) * 4 and np.all(nmpc.ocp.u_ref == 0)
+    kernels = [RiccatiKernel(nmpc.ocp, True, jit, "test_kernel") for jit in (True, False)]
     assert kernels[1].how == "vm: jit=False"
     rng = np.random.default_rng(3)
     free, fix = rng.random((10, 4)) > 0.2, 0.01 * rng.standard_normal((10, 4))
     for k in kernels:
-        k.w[:] = nmpc._plan_w
+        k.w[:] = nmpc.iterate.w
         k.p[:] = nmpc.parameter_vector(x0, ref_horizon(reference, 0.0, 10))
-        k.lam[:] = nmpc._costate[1:]
+        k.lam[:] = nmpc.ocp.costates(nmpc.iterate.lam_g)[1:]
         k.free[:], k.fix[:] = free, fix
         assert k()
     a, b = kernels
@@ -291,7 +292,7 @@ def test_compilation_falls_back_cleanly_and_caches(reference, tmp_path, monkeypa
     assert compile_function(fn)[1] == "vm: QUADLIB_NO_JIT is set"
     # the controller still works without a compiler (CasADi's virtual machine), with the same result
     nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend="rti"))
-    assert nmpc.kernel.how.startswith("vm:")
+    assert nmpc.backend.kernel.how.startswith("vm:")
     sol = nmpc.solve(x0_chapter4(), ref_horizon(reference, 0.0, N_SHORT))
     assert sol.success and sol.status == "QP solved (riccati)"
     monkeypatch.delenv("QUADLIB_NO_JIT")

@@ -101,17 +101,9 @@ def _timing(result: Result) -> dict:
 
 
 def _solver_info(nmpc: NMPC) -> dict:
-    """What ran: QP solver, compiled or not, QP statistics (RTI/SQP), warm retries (NLP backends)."""
-    s = nmpc.settings
-    info: dict = {"backend": s.backend}
-    if s.backend in ("rti", "sqp"):
-        info["qp_solver"] = s.rti_qp_solver
-        if nmpc.kernel is not None:
-            info["riccati_kernel"] = nmpc.kernel.how
-        info["qp_stats"] = dict(nmpc.qp_stats)
-    else:
-        info["nlp_stats"] = dict(nmpc.nlp_stats)
-    return info
+    """What ran, as the backend describes it: QP solver, compiled or not, QP statistics (RTI/SQP), warm
+    retries (NLP backends)."""
+    return {"backend": nmpc.settings.backend, **nmpc.backend.describe()}
 
 
 def _order(backends) -> tuple[str, ...]:

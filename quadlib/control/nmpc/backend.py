@@ -1,0 +1,143 @@
+"""The solver-backend interface of the NMPC and the registry of backends by name.
+
+A backend solves the one multiple-shooting NLP of :mod:`quadlib.control.nmpc.ocp`.  It is built once per
+:class:`~quadlib.control.nmpc.core.NMPC` from the OCP and the settings, and per control period receives the
+parameter vector p = [X(k), R_X(k)] and the warm start (the previous iterate shifted by one stage, or
+``None``), and returns a :class:`BackendResult`: the iterate, its multipliers, status and iterations.  It
+never builds an ``NMPCSolution`` and never applies a fallback: that is the core's job.
+
+Adding a backend = one module in :mod:`quadlib.control.nmpc.backends` with a :class:`Backend` subclass
+decorated by :func:`register` (and imported by that package's ``__init__``).  The registry is the only
+place where backend names are looked up.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from quadlib.control.nmpc.ocp import OCP
+    from quadlib.control.nmpc.settings import NMPCSettings
+
+
+@dataclass
+class Iterate:
+    """A primal-dual point of the NLP: what the warm start carries from one control period to the next.
+
+    Attributes
+    ----------
+    w : decision vector (stage-wise, see :class:`~quadlib.control.nmpc.ocp.NLPLayout`)
+    lam_x : multipliers of the simple bounds on w (CasADi sign: < 0 on a lower, > 0 on an upper bound)
+    lam_g : multipliers of the constraints g (CasADi sign); the dynamics rows hold minus the costates
+    active : (N, 4) active input bounds (-1 lower, +1 upper, 0 free), for backends that track an active
+        set (``None`` otherwise)
+    """
+
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    active: np.ndarray | None = None
+
+
+@dataclass
+class BackendResult:
+    """What a backend returns for one control period.
+
+    ``success`` is the backend's own verdict (converged / QP solved); the core also rejects non-finite
+    numbers.  ``iterate`` may be ``None`` when the solver produced nothing usable.  ``iterations`` are NLP
+    iterations (RTI/SQP: SQP steps, plus those of a backup solver), ``qp_iterations`` QP solves (RTI/SQP
+    only), ``detail`` an exception message or what went wrong (empty for a normal solve).
+    """
+
+    success: bool
+    status: str
+    iterations: int
+    iterate: Iterate | None
+    qp_iterations: int | None = None
+    detail: str = ""
+
+
+class Backend(ABC):
+    """A solver of the NMPC's NLP (see the module docstring).
+
+    Subclasses set :attr:`name` (the ``NMPCSettings.backend`` value) and implement :meth:`solve`; they
+    may override :meth:`available` (a CasADi plugin may be missing) and :meth:`check_settings` (settings
+    only this backend uses, checked when the settings are made).  :attr:`stats` is a dict of counts of the
+    run (reset by :meth:`reset`), :meth:`describe` what ran (for the benchmark).
+    """
+
+    name: ClassVar[str]
+
+    def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
+        self.ocp, self.settings = ocp, settings
+        self.stats: dict[str, int] = {}
+
+    @classmethod
+    def available(cls) -> bool:
+        """Whether the installed CasADi provides what this backend needs."""
+        return True
+
+    @classmethod
+    def check_settings(cls, settings: NMPCSettings) -> None:
+        """Raise ``ValueError`` (naming the field) for settings this backend cannot honour."""
+
+    @abstractmethod
+    def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
+        """Solve the NLP for parameters ``p`` from ``warm`` (shifted previous iterate) or the cold guess."""
+
+    def reset(self) -> None:
+        """Zero the statistics (the core forgets the warm start itself)."""
+        for key in self.stats:
+            self.stats[key] = 0
+
+    def describe(self) -> dict:
+        """What ran (solver, compiled kernels) and the run's statistics, plain JSON-able."""
+        return {"stats": dict(self.stats)}
+
+
+def status_string(stats: dict) -> str:
+    """The solver's own return status from its statistics."""
+    status = stats.get("return_status", stats.get("unified_return_status", "unknown"))
+    if not isinstance(status, str):
+        status = f"{status} ({stats.get('unified_return_status', '?')})"
+    return status
+
+
+_REGISTRY: dict[str, type[Backend]] = {}
+
+
+def register(cls: type[Backend]) -> type[Backend]:
+    """Class decorator: make ``cls`` available as ``NMPCSettings(backend=cls.name)``."""
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"backend class {cls.__name__} must define a non-empty str `name`")
+    if name in _REGISTRY and _REGISTRY[name] is not cls:
+        raise ValueError(f"a backend named {name!r} is already registered ({_REGISTRY[name].__name__})")
+    _REGISTRY[name] = cls
+    return cls
+
+
+def _load_builtin() -> None:
+    import quadlib.control.nmpc.backends  # noqa: F401  (registers the built-in backends)
+
+
+def names() -> tuple[str, ...]:
+    """Names of every registered backend, in registration order."""
+    _load_builtin()
+    return tuple(_REGISTRY)
+
+
+def available_backends() -> tuple[str, ...]:
+    """Registered backends usable with the installed CasADi."""
+    return tuple(n for n in names() if _REGISTRY[n].available())
+
+
+def backend_class(name: str) -> type[Backend]:
+    """The backend class registered as ``name``; ``ValueError`` listing the registered ones otherwise."""
+    known = names()
+    if not isinstance(name, str) or name not in _REGISTRY:
+        raise ValueError(f"unknown NMPC backend {name!r}; registered backends: {list(known)}")
+    return _REGISTRY[name]

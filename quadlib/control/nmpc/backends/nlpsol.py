@@ -1,0 +1,96 @@
+"""Base of the backends that hand the whole NLP to a CasADi ``nlpsol`` plugin (IPOPT, FATROP, ...)."""
+from __future__ import annotations
+
+from typing import ClassVar
+
+import casadi as ca
+import numpy as np
+
+from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status_string
+from quadlib.control.nmpc.codegen import check_size
+from quadlib.control.nmpc.ocp import OCP
+from quadlib.control.nmpc.settings import NMPCSettings, merge_options
+
+_COMMON_SOLVER_OPTIONS = {"print_time": False, "error_on_fail": False}
+
+
+class NlpsolBackend(Backend):
+    """Solve the NLP with the ``nlpsol`` plugin :attr:`plugin`; not registered itself.
+
+    Subclasses give :meth:`options` (ours, for a cold or a warm-started solve; ``NMPCSettings.solver_options``
+    are merged over them).  Warm start: the shifted primal-dual point (the plugin may ignore the duals).
+    With ``retry_warm_failures_cold`` a warm solve that fails is retried once with the cold options
+    (counted in ``stats['warm_retries']``) before it counts as a failure.
+    """
+
+    plugin: ClassVar[str]
+    retry_warm_failures_cold: ClassVar[bool] = False
+
+    def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
+        super().__init__(ocp, settings)
+        #: NLP backends: warm solves retried with the cold options.
+        self.stats = {"warm_retries": 0}
+        self._solvers: dict[bool, ca.Function] = {False: self._build(False)}
+        if settings.warm_start:
+            self._solvers[True] = self._build(True)
+
+    @classmethod
+    def available(cls) -> bool:
+        return ca.has_nlpsol(cls.plugin)
+
+    def options(self, warm: bool) -> dict:
+        """Our ``nlpsol`` options for a cold (``warm=False``) or a warm-started solve."""
+        raise NotImplementedError
+
+    def _build(self, warm: bool) -> ca.Function:
+        lay = self.ocp.layout
+        opts = merge_options(merge_options(_COMMON_SOLVER_OPTIONS, self.options(warm)), self.settings.solver_options)
+        name = f"nmpc_{self.name}" + ("_warm" if warm else "")
+        try:
+            solver = ca.nlpsol(name, self.plugin, self.ocp.nlp, opts)
+        except RuntimeError as exc:
+            if not self.settings.solver_options:
+                raise
+            raise ValueError(f"NMPCSettings.solver_options={self.settings.solver_options!r} rejected by "
+                             f"{self.plugin}: {str(exc).strip().splitlines()[-1]}") from exc
+        for arg, n in (("x0", lay.n_w), ("lbx", lay.n_w), ("ubx", lay.n_w), ("p", lay.n_p),
+                       ("lbg", lay.n_g), ("ubg", lay.n_g), ("lam_x0", lay.n_w), ("lam_g0", lay.n_g)):
+            check_size(f"{solver.name()} input {arg}", (solver.numel_in(arg),), (n,))
+        return solver
+
+    def _solver(self, warm: bool) -> ca.Function:
+        if warm not in self._solvers:                  # e.g. a backup solver asked for a warm solve
+            self._solvers[warm] = self._build(warm)
+        return self._solvers[warm]
+
+    def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
+        ocp = self.ocp
+        args = dict(p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
+        if warm is not None:
+            args.update(x0=warm.w, lam_x0=warm.lam_x, lam_g0=warm.lam_g)
+        else:
+            args["x0"] = ocp.cold_guess(x0)
+        solver = self._solver(warm is not None)
+        sol, error = self._call(solver, args)
+        if (warm is not None and self.retry_warm_failures_cold
+                and (error is not None or not bool(solver.stats().get("success", False)))):
+            self.stats["warm_retries"] += 1          # robust retry: cold barrier from the shifted plan
+            solver = self._solver(False)
+            sol, error = self._call(solver, args)
+        if error is not None:
+            return BackendResult(False, "solver exception", 0, None, detail=str(error))
+        stats = solver.stats()
+        iterate = Iterate(w=np.asarray(sol["x"]).ravel(), lam_x=np.asarray(sol["lam_x"]).ravel(),
+                          lam_g=np.asarray(sol["lam_g"]).ravel())
+        return BackendResult(bool(stats.get("success", False)), status_string(stats),
+                             int(stats.get("iter_count", -1)), iterate)
+
+    @staticmethod
+    def _call(solver: ca.Function, args: dict):
+        try:
+            return solver(**args), None
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
+            return None, exc
+
+    def describe(self) -> dict:
+        return {"nlp_stats": dict(self.stats)}

@@ -1,0 +1,180 @@
+"""The NMPC of thesis section 4.3: the OCP built once, a registered backend, warm start and fallback.
+
+Per control period :meth:`NMPC.solve` checks its input, shifts the previous iterate by one stage
+(4.57)-(4.59) as the warm start, hands the parameter vector to the backend, and turns what the backend
+returns into an :class:`NMPCSolution`.  Only here are solutions built and fallbacks applied, the same way
+for every backend.
+
+Failure handling: a failed solve (the backend reports failure, raises, or returns non-finite numbers; or
+a non-finite feedback state) never applies its result.  The controller applies the first control of the
+previous plan shifted by one step (4.58)-(4.59) (or, with no plan yet, the hover thrust clipped to the
+bounds), marks ``success=False, fallback=True`` and counts the event in :attr:`NMPC.counters`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadlib.control.nmpc import backend as registry
+from quadlib.control.nmpc.backend import BackendResult, Iterate
+from quadlib.control.nmpc.ocp import OCP
+from quadlib.control.nmpc.settings import NMPCSettings
+from quadlib.core.validate import finite_array
+from quadlib.vehicle.model import N_STATES
+from quadlib.vehicle.params import InputLimits, QuadParams
+
+
+@dataclass
+class NMPCSolution:
+    """Result of one NMPC solve.
+
+    Attributes
+    ----------
+    u : (4,) control to apply now, U(k) of (4.34) [N, N m, N m, N m] (clipped to the bounds (4.61))
+    U : (N, 4) planned controls P_U(k) of (4.34), rows = time
+    X : (N+1, 12) predicted states P_X(k) of (4.36), transposed to rows = time
+    success : the solver converged (RTI: the QP was solved; SQP: the steps converged) with finite numbers
+    status : solver status string from the solver's own statistics (e.g. IPOPT ``'Solve_Succeeded'``;
+        RTI/SQP ``'QP solved (riccati)'``, ``'<status> (piqp fallback)'``, ``'<status> (ipopt backup)'``), or
+        ``'non-finite feedback state'`` / ``'solver exception'`` for failures detected before/around the call
+    iterations : NLP iterations (RTI/SQP: SQP steps, plus the backup solver's iterations if it ran)
+    solve_time : wall time of the whole :meth:`NMPC.solve` call [s] (``time.perf_counter``; checks, warm
+        start, solver(s), result -- the same measure for every backend)
+    cost : J_N of (4.42) at the plan (NaN when the solve failed)
+    fallback : the returned plan is the shifted previous plan (or hover), not a new solution
+    qp_iterations : RTI/SQP only: QP solves summed over the SQP steps (Riccati solves of the active-set
+        loop, or the general QP solver's iterations)
+    detail : what the fallback did, or the exception message (empty for a normal solve)
+    """
+
+    u: np.ndarray
+    U: np.ndarray
+    X: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    cost: float
+    fallback: bool = False
+    qp_iterations: int | None = None
+    detail: str = ""
+
+
+class NMPC:
+    """The multiple-shooting NMPC (4.44)-(4.62), built once; :meth:`solve` per control period.
+
+    Parameters
+    ----------
+    settings : :class:`~quadlib.control.nmpc.settings.NMPCSettings`
+    params : model parameters of the prediction model (3.30)
+    limits : input bounds (4.61) and the tilt bound of (4.62)
+
+    Attributes: ``ocp`` (the NLP, :class:`~quadlib.control.nmpc.ocp.OCP`), ``layout`` (its index maps),
+    ``backend`` (the registered solver backend of ``settings.backend``; ``backend.stats`` counts its
+    events), ``iterate`` (the last accepted or shifted primal-dual point, ``None`` before the first solve),
+    ``counters`` (failures and fallbacks of the run).
+    """
+
+    def __init__(self, settings: NMPCSettings = NMPCSettings(), params: QuadParams = QuadParams(),
+                 limits: InputLimits = InputLimits()) -> None:
+        if not isinstance(settings, NMPCSettings):
+            raise ValueError(f"settings must be an NMPCSettings, got {type(settings).__name__}")
+        self.settings, self.params, self.limits = settings, params, limits
+        self.ocp = OCP(settings, params, limits)
+        self.layout = self.ocp.layout
+        self.f_d = self.ocp.f_d
+        self.backend = registry.backend_class(settings.backend)(self.ocp, settings)
+        self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous plan (warm start) and zero the counters and the backend's statistics."""
+        self.iterate: Iterate | None = None
+        for key in self.counters:
+            self.counters[key] = 0
+        self.backend.reset()
+
+    # --- thin access to the OCP (diagnostics, tests) ------------------------------------------------------
+    def cold_guess(self, x0: np.ndarray) -> np.ndarray:
+        return self.ocp.cold_guess(x0)
+
+    def parameter_vector(self, x0: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
+        return self.ocp.parameter_vector(x0, x_ref)
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.ocp.unpack(w)
+
+    def constraint_values(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return self.ocp.constraint_values(w, p)
+
+    def cost(self, w: np.ndarray, p: np.ndarray) -> float:
+        return self.ocp.cost(w, p)
+
+    # --- solve --------------------------------------------------------------------------------------------
+    def solve(self, x0, x_ref) -> NMPCSolution:
+        """Solve the NLP (4.53) for feedback state ``x0`` (12,) and reference ``x_ref`` (N+1, 12).
+
+        ``x_ref`` row j is X^ref(k+j) of (4.38).  A non-finite ``x0`` is treated as a solver failure
+        (fallback, counted); a wrongly shaped or non-finite reference raises ``ValueError``.  The reported
+        ``solve_time`` is the wall time of this whole call (checks, warm start, solver, result), the same
+        measure for every backend.
+        """
+        t_start = time.perf_counter()
+        N = self.settings.horizon
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (N_STATES,):
+            raise ValueError(f"x0 must have shape ({N_STATES},) (state of eq. 3.24), got shape {x0.shape}")
+        x_ref = finite_array("x_ref", x_ref)
+        if x_ref.shape != (N + 1, N_STATES):
+            raise ValueError(f"x_ref must have shape (N+1, 12) = ({N + 1}, {N_STATES}) (reference matrix R_X(k) "
+                             f"of (4.38), rows = time), got shape {x_ref.shape}")
+        shifted = None if self.iterate is None else self.ocp.shift(self.iterate)
+        if not np.all(np.isfinite(x0)):
+            return self._fallback(shifted, x0, BackendResult(False, "non-finite feedback state", 0, None), t_start)
+        p = self.ocp.parameter_vector(x0, x_ref)
+        try:
+            res = self.backend.solve(p, x0, shifted if self.settings.warm_start else None)
+        except RuntimeError as exc:  # a backend should catch its solver's errors; this is the safety net
+            res = BackendResult(False, "solver exception", 0, None, detail=str(exc))
+        it = res.iterate
+        cost = self.ocp.cost(it.w, p) if res.success and it is not None else float("nan")
+        if not (res.success and _finite(it) and np.isfinite(cost)):
+            return self._fallback(shifted, x0, res, t_start)
+        self.iterate = it
+        return self._solution(it.w, True, res, t_start, cost)
+
+    def _solution(self, w: np.ndarray, success: bool, res: BackendResult, t_start: float, cost: float,
+                  fallback: bool = False) -> NMPCSolution:
+        X, U = self.ocp.unpack(w)
+        u = np.clip(U[0], self.limits.u_min, self.limits.u_max)  # IPOPT may relax bounds by ~1e-8
+        return NMPCSolution(u=u, U=U, X=X, success=success, status=res.status, iterations=res.iterations,
+                            solve_time=time.perf_counter() - t_start, cost=cost, fallback=fallback,
+                            qp_iterations=res.qp_iterations)
+
+    def _fallback(self, shifted: Iterate | None, x0: np.ndarray, res: BackendResult,
+                  t_start: float) -> NMPCSolution:
+        """Failed solve: apply the shifted previous plan (4.58)-(4.59), or hover when there is none."""
+        self.counters["nmpc_failures"] += 1
+        self.counters["nmpc_fallbacks"] += 1
+        if shifted is not None:
+            self.iterate = shifted                    # the plan we now follow; duals keep their shift too
+            sol = self._solution(shifted.w, False, res, t_start, float("nan"), fallback=True)
+            sol.detail = res.detail or "applied the shifted previous plan (4.58)-(4.59)"
+            return sol
+        ocp, N = self.ocp, self.settings.horizon
+        U = np.tile(ocp.u_hover, (N, 1))
+        X = np.full((N + 1, N_STATES), np.nan)
+        if np.all(np.isfinite(x0)):
+            X[0] = x0
+            for j in range(N):
+                X[j + 1] = np.asarray(ocp.f_d(X[j], U[j])).ravel()
+        return NMPCSolution(u=ocp.u_hover.copy(), U=U, X=X, success=False, status=res.status,
+                            iterations=res.iterations, solve_time=time.perf_counter() - t_start,
+                            cost=float("nan"), fallback=True, qp_iterations=res.qp_iterations,
+                            detail=res.detail or "no previous plan: applied the hover input clipped to the bounds")
+
+
+def _finite(it: Iterate | None) -> bool:
+    return it is not None and all(np.all(np.isfinite(a)) for a in (it.w, it.lam_x, it.lam_g))

@@ -1,0 +1,307 @@
+"""SQP on the NMPC's NLP, shared by the ``'rti'`` and ``'sqp'`` backends.
+
+A QP step at the linearisation point w: the Riccati kernel (:mod:`quadlib.control.nmpc.riccati`) with a
+primal-dual active-set loop on the input bounds, or a general sparse QP solver (CasADi ``conic``) on the
+same linearisation with the constant Gauss-Newton cost Hessian.  Converging iterations take exact-penalty
+line-search steps (:mod:`quadlib.control.nmpc.linesearch`) and, when they do not converge, hand the NLP to
+a backup interior-point solver (the registered IPOPT backend) warm-started from the SQP iterate.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import casadi as ca
+import numpy as np
+
+from quadlib.control.nmpc import backend as registry
+from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status_string
+from quadlib.control.nmpc.codegen import check_size
+from quadlib.control.nmpc.linesearch import LS_FULL_STEP, MeritFunction, backtrack, penalty_parameter
+from quadlib.control.nmpc.ocp import AS_TOL, OCP
+from quadlib.control.nmpc.riccati import RiccatiKernel
+from quadlib.control.nmpc.settings import NMPCSettings, available_rti_qp_solvers
+from quadlib.vehicle.model import N_INPUTS
+
+#: Largest number of active-set changes (Riccati solves) per QP before the general QP solver is used.
+AS_MAX_SOLVES = 20
+#: Largest number of SQP steps of a converging call before the NLP goes to the backup solver (IPOPT).
+SQP_MAX_STEPS = 30
+#: Name of the registered backend that solves the NLP when the SQP iterations do not converge.
+BACKUP_BACKEND = "ipopt"
+_QP_COMMON_OPTIONS = {"print_time": False, "error_on_fail": False}
+
+
+@dataclass
+class QPStep:
+    """One SQP step: the new point and its multipliers (CasADi signs), or ``ok=False``."""
+
+    ok: bool
+    w: np.ndarray
+    lam_x: np.ndarray | None
+    lam_g: np.ndarray | None
+    active: np.ndarray | None
+    qp_iterations: int
+    status: str
+
+
+class SQPSolver:
+    """SQP iterations on ``ocp``; ``exact_hessian`` selects Newton (exact Lagrangian Hessian) QPs."""
+
+    def __init__(self, ocp: OCP, settings: NMPCSettings, exact_hessian: bool) -> None:
+        self.ocp, self.settings, self.exact_hessian = ocp, settings, exact_hessian
+        lay, nlp = ocp.layout, ocp.nlp
+        w, p, g, f = nlp["x"], nlp["p"], nlp["g"], nlp["f"]
+        H = ca.hessian(f, w)[0]
+        if ca.depends_on(H, ca.vertcat(w, p)):
+            raise AssertionError("SQP: the cost Hessian must be constant (linear least-squares cost (4.40))")
+        self.H = ca.DM(ca.evalf(H))
+        c = ca.substitute(ca.gradient(f, w), w, ca.DM.zeros(lay.n_w))  # f = 1/2 w'Hw + c(p)'w + const
+        J = ca.jacobian(g, w)
+        self.linearisation = ca.Function("sqp_lin", [w, p], [g, J, c], ["w", "p"], ["g", "J", "c"])
+        uses_riccati = settings.rti_qp_solver == "riccati"
+        self.conic_name = settings.fallback_qp_solver if uses_riccati else settings.rti_qp_solver
+        qp_opts = {**_QP_COMMON_OPTIONS, **conic_options(self.conic_name, ocp)}
+        self.qp = ca.conic("nmpc_sqp_qp", self.conic_name, {"h": self.H.sparsity(), "a": J.sparsity()}, qp_opts)
+        check_size("SQP QP h", (self.qp.size1_in("h"), self.qp.size2_in("h")), (lay.n_w, lay.n_w))
+        check_size("SQP QP a", (self.qp.size1_in("a"), self.qp.size2_in("a")), (lay.n_g, lay.n_w))
+        self.kernel: RiccatiKernel | None = None
+        if uses_riccati:
+            self.kernel = RiccatiKernel(ocp, exact_hessian, settings.jit,
+                                        "nmpc_riccati_" + ("newton" if exact_hessian else "gn"))
+            N = ocp.horizon
+            self._u_lo = np.tile(ocp.limits.u_min, (N, 1))
+            self._u_hi = np.tile(ocp.limits.u_max, (N, 1))
+        #: Merit function of the line search of the converging SQP iterations.
+        self.merit = MeritFunction(ocp, settings.jit)
+        #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
+        #: backtracking steps, NLPs handed to the backup solver.
+        self.stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0, "backtracks": 0,
+                      "nlp_backups": 0}
+        self._backup = None
+
+    # ---------------------------------------------------------------------------------------------
+    def iterate(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None, converge: bool,
+                allow_conic: bool) -> BackendResult:
+        """SQP steps from ``warm`` (or the cold guess): one step, or until converged when ``converge``.
+
+        Converging iterations take exact-Hessian Newton steps if ``exact_hessian`` (Gauss-Newton whenever
+        a Newton step is not a descent direction or does not contract), line search on an exact-penalty
+        merit function, until the step is below ``tol``.  Whenever they do not converge within
+        ``min(max_iter, SQP_MAX_STEPS)`` steps, or a QP outside the Riccati solver's scope is met with
+        ``allow_conic=False``, the NLP is solved by the backup interior-point solver, so a reported success
+        of a converging call is always a converged NLP solution.
+        """
+        s, ocp = self.settings, self.ocp
+        N = ocp.horizon
+        max_steps = min(s.max_iter, SQP_MAX_STEPS) if converge else 1
+        if warm is None:
+            w, lam_g = ocp.cold_guess(x0), np.zeros(ocp.layout.n_g)
+            lam_x, active = np.zeros(ocp.layout.n_w), np.zeros((N, N_INPUTS), dtype=np.int8)
+        else:
+            w, lam_g, lam_x = warm.w, warm.lam_g, warm.lam_x
+            active = warm.active if warm.active is not None else np.zeros((N, N_INPUTS), np.int8)
+        newton = self.exact_hessian
+        self.merit.p[:] = p
+        qp_iter, status, converged, prev_step = 0, "not run", False, math.inf
+        step, mu, ok = 0, 0.0, False
+        try:
+            for step in range(1, max_steps + 1):
+                qp = self.qp_step(w, p, active, lam_g, lam_x, newton, allow_conic)
+                qp_iter += qp.qp_iterations
+                status, ok = qp.status, qp.ok
+                if not ok:
+                    break
+                dw = qp.w - w
+                w_scale = 1.0 + float(np.max(np.abs(w)))
+                step_norm = float(np.max(np.abs(dw)))
+                alpha = 1.0
+                if converge and step_norm > LS_FULL_STEP * w_scale:
+                    f0, g0, df = self.merit(w, dw)
+                    mu = penalty_parameter(mu, qp.lam_g)
+                    slope = df - mu * g0
+                    if newton and not slope < 0.0:       # Newton direction not a descent direction
+                        newton = False
+                        self.stats["newton_steps_rejected"] += 1
+                        continue
+                    alpha, n_back, _ = backtrack(self.merit, w, dw, mu, f0 + mu * g0, slope)
+                    self.stats["backtracks"] += n_back
+                if alpha == 1.0:
+                    w, lam_g = qp.w, qp.lam_g
+                else:
+                    w, lam_g = w + alpha * dw, lam_g + alpha * (qp.lam_g - lam_g)
+                lam_x, active = qp.lam_x, qp.active
+                if newton and step_norm > prev_step:        # no contraction: plain Gauss-Newton from here
+                    newton = False
+                    self.stats["newton_steps_rejected"] += 1
+                prev_step = step_norm
+                if converge and alpha == 1.0 and step_norm <= s.tol * w_scale:
+                    converged = True
+                    break
+            error = None
+        except RuntimeError as exc:
+            ok, error = False, exc
+        if converge and not converged:
+            # exactness first: the backup interior-point solver, warm-started from the SQP iterate
+            start = Iterate(w, lam_x, lam_g) if step > 1 else None
+            res = self._backup_solve(p, x0, start)
+            res.iterations += step
+            res.qp_iterations = qp_iter
+            return res
+        if error is not None:
+            return BackendResult(False, "QP solver exception", 0, None, detail=str(error))
+        if not ok:
+            return BackendResult(False, status, step, None, qp_iterations=qp_iter)
+        return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter)
+
+    def _backup_solve(self, p: np.ndarray, x0: np.ndarray, start: Iterate | None) -> BackendResult:
+        """Solve the NLP with the backup backend (built on first use) from ``start`` (or the cold guess)."""
+        self.stats["nlp_backups"] += 1
+        if self._backup is None:
+            self._backup = registry.backend_class(BACKUP_BACKEND)(self.ocp, self.settings)
+        res = self._backup.solve(p, x0, start)
+        res.status = f"{res.status} ({BACKUP_BACKEND} backup)"
+        if res.iterate is not None:
+            res.iterate.active = self.ocp.active_from_multipliers(res.iterate.w, res.iterate.lam_x)
+        return res
+
+    # ---------------------------------------------------------------------------------------------
+    def qp_step(self, w: np.ndarray, p: np.ndarray, active: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray,
+                newton: bool, allow_conic: bool = True) -> QPStep:
+        """One SQP step: solve the QP at ``w`` (Riccati with active set, else the general QP solver).
+
+        With ``allow_conic=False`` a QP the Riccati solver cannot handle returns ``ok=False`` instead.
+        """
+        k = self.kernel
+        if k is None:
+            return self._conic_step(w, p, lam_x)
+        ocp, lay = self.ocp, self.ocp.layout
+        k.w[:] = w
+        k.p[:] = p
+        U = w[lay.u]
+        use_newton = newton and k.exact_hessian
+        if k.exact_hessian:
+            k.lam[:] = ocp.costates(lam_g)[1:] if use_newton else 0.0
+        active = active.copy()
+        n_qp = 0
+        settled = False
+        while n_qp < AS_MAX_SOLVES:
+            free = active == 0
+            if free.all():                                   # the usual case: no input on a bound
+                k.free.fill(1.0)
+                k.fix.fill(0.0)
+            else:
+                k.free[:] = free
+                k.fix[:] = np.where(active < 0, self._u_lo - U, np.where(active > 0, self._u_hi - U, 0.0))
+            n_qp += 1
+            self.stats["riccati_solves"] += 1
+            if not k():
+                if use_newton:                               # Hessian not positive definite: Gauss-Newton
+                    use_newton = False
+                    k.lam[:] = 0.0
+                    self.stats["newton_steps_rejected"] += 1
+                    continue
+                return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+            U_new = k.w_new[lay.u]
+            add_lo = free & (U_new < self._u_lo - AS_TOL)
+            add_hi = free & (U_new > self._u_hi + AS_TOL)
+            drop = ((active < 0) & (k.nu > AS_TOL)) | ((active > 0) & (k.nu < -AS_TOL))
+            if not (add_lo.any() or add_hi.any() or drop.any()):
+                settled = True
+                break
+            active[add_lo], active[add_hi], active[drop] = -1, 1, 0
+        if not settled:
+            return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+        if np.max(np.abs(k.w_new[ocp.tilt_index])) > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active
+            return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+        lam_x_new = np.zeros(lay.n_w)
+        if not free.all():
+            lam_x_new[lay.u] = np.where(active != 0, k.nu, 0.0)
+        return QPStep(True, k.w_new.copy(), lam_x_new, ocp.lam_g_of_costates(k.costate), active, n_qp,
+                      "QP solved (riccati)")
+
+    def _conic_step(self, w: np.ndarray, p: np.ndarray, lam_x: np.ndarray, n_before: int = 0,
+                    allow: bool = True) -> QPStep:
+        """One SQP step with the general sparse QP (Gauss-Newton Hessian) of ``rti_qp_solver``/fallback."""
+        ocp, lay = self.ocp, self.ocp.layout
+        if not allow:
+            return QPStep(False, w, None, None, None, n_before, "QP outside the Riccati solver's scope")
+        if self.kernel is not None:
+            self.stats["conic_fallbacks"] += 1
+        g_k, J_k, c_k = self.linearisation(w, p)
+        Jw = ca.mtimes(J_k, w)                 # lbg <= g(w) + J (w_new - w) <= ubg
+        sol = self.qp(h=self.H, g=c_k, a=J_k, lba=ocp.lbg - g_k + Jw, uba=ocp.ubg - g_k + Jw, lbx=ocp.lbw,
+                      ubx=ocp.ubw, x0=w, lam_x0=lam_x, lam_a0=np.zeros(lay.n_g))
+        stats = self.qp.stats()
+        status = status_string(stats)
+        if self.kernel is not None:
+            status = f"{status} ({self.conic_name} fallback)"
+        n_qp = int(stats.get("iter_count", -1))
+        w_new = np.asarray(sol["x"]).ravel()
+        lam_x_new, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
+        return QPStep(ok, w_new, lam_x_new, lam_a, ocp.active_from_multipliers(w_new, lam_x_new),
+                      n_before + max(n_qp, 0), status)
+
+    def describe(self) -> dict:
+        out = {"qp_solver": self.settings.rti_qp_solver, "qp_stats": dict(self.stats)}
+        if self.kernel is not None:
+            out["riccati_kernel"] = self.kernel.how
+        return out
+
+
+def conic_options(name: str, ocp: OCP) -> dict:
+    """Options of a general QP solver (quiet, structure given where the solver takes it)."""
+    if name == "hpipm":
+        return {**ocp.layout.stage_sizes, "hpipm": {"mode": "speed", "iter_max": 100, "res_g_max": 1e-6,
+                                                    "res_b_max": 1e-6, "res_d_max": 1e-6, "res_m_max": 1e-6}}
+    if name == "osqp":
+        return {"osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "polish": True,
+                         "max_iter": 20000}, "warm_start_primal": True, "warm_start_dual": True}
+    if name == "qrqp":
+        return {"print_iter": False, "print_header": False, "print_info": False}
+    if name == "piqp":
+        return {"piqp": {"verbose": False}}
+    if name == "proxqp":
+        return {"proxqp": {"verbose": False}}
+    raise ValueError(f"unknown QP solver {name!r}")
+
+
+class SQPBackend(Backend):
+    """Base of the backends that run :class:`SQPSolver` (``'rti'``, ``'sqp'``); not registered itself.
+
+    Subclasses set ``exact_hessian`` (Newton QPs), ``converge_every_call`` (iterate every call to
+    convergence, else only the first, initialising call; later calls take one step) and
+    ``conic_fallback`` (a QP the Riccati solver cannot handle goes to the general QP solver; otherwise the
+    NLP goes to the backup solver).
+    """
+
+    exact_hessian: ClassVar[bool]
+    converge_every_call: ClassVar[bool]
+    conic_fallback: ClassVar[bool]
+
+    def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
+        super().__init__(ocp, settings)
+        self.solver = SQPSolver(ocp, settings, self.exact_hessian)
+        self.stats = self.solver.stats
+
+    @property
+    def kernel(self) -> RiccatiKernel | None:
+        """The Riccati kernel (``None`` when ``rti_qp_solver`` is a general QP solver)."""
+        return self.solver.kernel
+
+    @classmethod
+    def check_settings(cls, settings: NMPCSettings) -> None:
+        for name in ("rti_qp_solver", "fallback_qp_solver"):
+            q = getattr(settings, name)
+            if q != "riccati" and not ca.has_conic(q):
+                raise ValueError(f"NMPCSettings.{name}={q!r} is not available in the installed CasADi; "
+                                 f"available: {list(available_rti_qp_solvers())}")
+
+    def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
+        converge = warm is None or self.converge_every_call
+        return self.solver.iterate(p, x0, warm, converge, allow_conic=self.conic_fallback)
+
+    def describe(self) -> dict:
+        return self.solver.describe()
