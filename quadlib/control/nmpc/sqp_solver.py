@@ -80,6 +80,8 @@ class SQPSolver:
         self.stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0, "backtracks": 0,
                       "nlp_backups": 0}
         self._backup = None
+        if settings.solver_options:                     # they are the backup's: check them now
+            self._backup = registry.backend_class(BACKUP_BACKEND)(ocp, settings)
 
     # ---------------------------------------------------------------------------------------------
     def iterate(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None, converge: bool,

@@ -24,6 +24,7 @@ class FatropBackend(NlpsolBackend):
     name = "fatrop"
     plugin = "fatrop"
     retry_warm_failures_cold = True
+    checks_options_on_call = True
 
     def options(self, warm: bool) -> dict:
         s = self.settings

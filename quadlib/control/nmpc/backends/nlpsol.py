@@ -10,6 +10,7 @@ from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status
 from quadlib.control.nmpc.codegen import check_size
 from quadlib.control.nmpc.ocp import OCP
 from quadlib.control.nmpc.settings import NMPCSettings, merge_options
+from quadlib.vehicle.model import N_STATES
 
 _COMMON_SOLVER_OPTIONS = {"print_time": False, "error_on_fail": False}
 
@@ -25,6 +26,9 @@ class NlpsolBackend(Backend):
 
     plugin: ClassVar[str]
     retry_warm_failures_cold: ClassVar[bool] = False
+    #: The plugin checks its own option names only when it is first called (FATROP): with user options,
+    #: one probe solve at build time turns an unknown name into a ``ValueError`` there.
+    checks_options_on_call: ClassVar[bool] = False
 
     def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
         super().__init__(ocp, settings)
@@ -43,16 +47,20 @@ class NlpsolBackend(Backend):
         raise NotImplementedError
 
     def _build(self, warm: bool) -> ca.Function:
-        lay = self.ocp.layout
+        ocp, lay = self.ocp, self.ocp.layout
         opts = merge_options(merge_options(_COMMON_SOLVER_OPTIONS, self.options(warm)), self.settings.solver_options)
         name = f"nmpc_{self.name}" + ("_warm" if warm else "")
         try:
-            solver = ca.nlpsol(name, self.plugin, self.ocp.nlp, opts)
+            solver = ca.nlpsol(name, self.plugin, ocp.nlp, opts)
+            if self.settings.solver_options and self.checks_options_on_call:
+                hover = np.zeros(N_STATES)
+                solver(x0=ocp.cold_guess(hover), p=ocp.parameter_vector(hover, np.zeros(lay.p_ref.shape)),
+                       lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
         except RuntimeError as exc:
             if not self.settings.solver_options:
                 raise
             raise ValueError(f"NMPCSettings.solver_options={self.settings.solver_options!r} rejected by "
-                             f"{self.plugin}: {str(exc).strip().splitlines()[-1]}") from exc
+                             f"{self.plugin}: {_reason(exc)}") from exc
         for arg, n in (("x0", lay.n_w), ("lbx", lay.n_w), ("ubx", lay.n_w), ("p", lay.n_p),
                        ("lbg", lay.n_g), ("ubg", lay.n_g), ("lam_x0", lay.n_w), ("lam_g0", lay.n_g)):
             check_size(f"{solver.name()} input {arg}", (solver.numel_in(arg),), (n,))
@@ -94,3 +102,12 @@ class NlpsolBackend(Backend):
 
     def describe(self) -> dict:
         return {"nlp_stats": dict(self.stats)}
+
+
+def _reason(exc: Exception) -> str:
+    """The line of a CasADi error message that says what was wrong with an option."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for ln in lines:
+        if any(key in ln for key in ("Unknown option", "No such", "not supported", "Invalid")):
+            return ln.split(": ", 1)[-1] if ln.startswith(".../") else ln
+    return lines[-1] if lines else type(exc).__name__
