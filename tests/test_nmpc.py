@@ -303,7 +303,7 @@ def test_compilation_falls_back_cleanly_and_caches(reference, tmp_path, monkeypa
         pytest.skip(f"no working C compiler here: {how1}")
     assert (how1, how2) == ("compiled", "cached")
     assert np.allclose(np.asarray(f2([0.1, 0.2, 0.3])).ravel(), 2 * np.sin([0.1, 0.2, 0.3]))
-    assert [p.suffix for p in (tmp_path / "jit").iterdir()] == [".so"]      # no build leftovers
+    assert [p.suffix for p in (tmp_path / "jit").iterdir()] == [".jit"]     # no build leftovers
     assert ((tmp_path / "jit").stat().st_mode & 0o077) == 0                 # private cache folder
     assert nmpc.solve(x0_chapter4(), ref_horizon(reference, DT, N_SHORT)).success
 
