@@ -53,3 +53,25 @@ def test_imports_only_run_downwards(path):
             if target != own:
                 upward.append(f"line {line}: {module} ({target} is not below {own})")
     assert not upward, f"{path.relative_to(PACKAGE_DIR)} imports upwards:\n" + "\n".join(upward)
+
+
+#: A module longer than this holds more than one idea: split it (the largest today is about 500 lines).
+MAX_MODULE_LINES = 550
+
+
+@pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(PACKAGE_DIR)))
+def test_no_module_holds_too_much(path):
+    lines = len(path.read_text(encoding="utf-8").splitlines())
+    assert lines <= MAX_MODULE_LINES, f"{path.relative_to(PACKAGE_DIR)} has {lines} lines (> {MAX_MODULE_LINES})"
+
+
+def test_backend_names_are_compared_only_in_the_registry():
+    """Adding an NMPC backend is one module and one registration: no code outside the registry asks for a name."""
+    import re
+
+    from quadlib.control.nmpc import BACKENDS
+
+    pattern = re.compile(r"""(==|!=)\s*["'](%s)["']|["'](%s)["']\s*(==|!=)""" % ("|".join(BACKENDS), "|".join(BACKENDS)))
+    offenders = [f"{p.relative_to(PACKAGE_DIR)}:{i}" for p in _modules()
+                 for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if pattern.search(line)]
+    assert not offenders, f"backend names compared outside the registry: {offenders}"
