@@ -38,7 +38,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc import BACKENDS, NMPC, NMPCController, NMPCSettings, jit_cache_dir
+from quadlib.control.nmpc import BACKENDS, NMPC, THESIS_BACKEND, NMPCController, NMPCSettings, jit_cache_dir
 from quadlib.core.io import atomic_write_text
 from quadlib.core.validate import positive, positive_int
 from quadlib.simulation.closed_loop import Result, run_closed_loop
@@ -111,7 +111,7 @@ def _order(backends) -> tuple[str, ...]:
     backends = tuple(dict.fromkeys(backends))
     for b in backends:
         _settings(b, 1)                                   # validates the name
-    return ("ipopt",) + tuple(b for b in backends if b != "ipopt")
+    return (THESIS_BACKEND,) + tuple(b for b in backends if b != THESIS_BACKEND)
 
 
 def benchmark_single(backends=BACKENDS, steps: int = 200, horizon: int = 100) -> dict:
@@ -139,7 +139,7 @@ def benchmark_single(backends=BACKENDS, steps: int = 200, horizon: int = 100) ->
     horizon = positive_int("horizon", horizon)
     order = _order(backends)
     runs = {b: _run(_settings(b, horizon), steps) for b in order}
-    ref = runs["ipopt"][0]
+    ref = runs[THESIS_BACKEND][0]
     ref_pos = ref.x[:, _POSITION]
     ipopt_median = _timing(ref)["median_ms"]
     out = {}
@@ -155,7 +155,7 @@ def benchmark_single(backends=BACKENDS, steps: int = 200, horizon: int = 100) ->
         row["rms_tracking_error_m"] = {name: float(v) for name, v in zip("xyz", np.sqrt(np.mean(err**2, axis=0)))}
         row["solver"] = _solver_info(nmpc)
         out[b] = row
-    return {"scenario": _scenario(steps, horizon), "backends": out, "reference_backend": "ipopt"}
+    return {"scenario": _scenario(steps, horizon), "backends": out, "reference_backend": THESIS_BACKEND}
 
 
 def benchmark_warm_start(backends=BACKENDS, steps: int = 60, horizon: int = 100) -> dict:

@@ -41,9 +41,11 @@ from quadlib.control.nmpc.settings import (
 
 #: Names of the registered solver backends (registration order; the thesis's IPOPT first).
 BACKENDS = _names()
+#: The thesis's solver: the reference the benchmark measures every other backend against.
+THESIS_BACKEND = "ipopt"
 
 __all__ = ["BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "NMPC", "OCP", "Q_TABLE_4_4",
-           "R_TABLE_4_4", "RTI_QP_SOLVERS", "TILT_STATES", "Backend", "BackendResult", "BufferedCall",
+           "R_TABLE_4_4", "THESIS_BACKEND", "RTI_QP_SOLVERS", "TILT_STATES", "Backend", "BackendResult", "BufferedCall",
            "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution", "RiccatiKernel",
            "available_backends", "available_rti_qp_solvers", "compile_function", "jit_cache_dir", "register",
            "shift_stages"]
