@@ -13,6 +13,16 @@ Two choices the thesis leaves open or prints inconsistently (also listed in ``qu
   with the rotation of (4.3) differentiated); the inner-loop error rates use a backward difference of the
   angle reference minus the Euler-angle rate of the state from (3.19).
 
+Where the D terms act (``derivative``, a switch of the ``as_run`` profile, ``quadlib.reproduction.profiles``):
+
+* ``'error'`` (default, (4.4)-(4.12) as printed): k_D times the derivative of the error, as above.
+* ``'measurement'``: k_D times the derivative of the *measured* quantity with its sign flipped ("derivative
+  on measurement", the classical Simulink/industrial PD that does not kick on reference steps): -v^b =
+  -R(psi) [x', y'] in (4.4)-(4.5), -phi', -theta' in (4.6)-(4.8), -z' in (4.10), -psi' in (4.12).  On a ramp
+  reference y_ref = v t it leaves the steady lag e = (k_D / k_P) v (e.g. on z: k_P e_z - k_D z' = 0).
+
+The yaw D term acts on -psi' in both modes (psi_ref is piecewise constant, so the two coincide between steps).
+
 The controller works on one state ``(12,)`` or on a batch ``(B, 12)`` with per-row gains ``(B, 8)``,
 which is how :mod:`quadlib.tuning.ga` simulates a whole population in one vectorised pass.
 """
@@ -29,6 +39,8 @@ from quadlib.vehicle.reference import Helix
 
 #: Cascade-PD control period [s] (the thesis does not state it; a choice listed in quadlib.reproduction.choices).
 PD_DT = 0.01
+#: Where the D terms act: on the derivative of the error (as printed) or on minus the measured rate.
+PD_DERIVATIVES = ("error", "measurement")
 #: Names of the 8 free gains (the 12-gain vector of (4.14) under the symmetry x = y, phi = theta).
 FREE_GAIN_NAMES = ("kp_xy", "kd_xy", "kp_z", "kd_z", "kp_att", "kd_att", "kp_psi", "kd_psi")
 
@@ -94,13 +106,18 @@ class CascadePD:
     reference : a reference with ``states(t)`` (e.g. :class:`quadlib.vehicle.reference.Helix`)
     dt : control period [s]
     params, limits : model parameters and saturations
+    derivative : ``'error'`` (D on the error derivative, as printed) or ``'measurement'`` (D on minus the
+        measured rates), see the module docstring
 
     After each call, :attr:`signals` holds the quantities the GA cost (4.15)-(4.20) integrates:
     ``e_xb, e_yb, e_z, e_phi, e_theta, e_psi`` and the applied inputs.
     """
 
     def __init__(self, gains, reference: Helix, dt: float, params: QuadParams = QuadParams(),
-                 limits: InputLimits = InputLimits()) -> None:
+                 limits: InputLimits = InputLimits(), derivative: str = "error") -> None:
+        if derivative not in PD_DERIVATIVES:
+            raise ValueError(f"derivative must be one of {PD_DERIVATIVES}, got {derivative!r}")
+        self.derivative = derivative
         if isinstance(gains, PDGains):
             gains = gains.as_array()
         g = finite_array("gains", gains)
@@ -136,8 +153,13 @@ class CascadePD:
         de_y = ref[State.YDOT] - x[..., State.YDOT]
         e_xb = c * e_x + s * e_y                                   # (4.3)
         e_yb = -s * e_x + c * e_y
-        de_xb = c * de_x + s * de_y + psi_dot * e_yb               # time derivative of (4.3)
-        de_yb = -s * de_x + c * de_y - psi_dot * e_xb
+        on_measurement = self.derivative == "measurement"
+        if on_measurement:                                         # D on -v^b, the measured body-frame velocity
+            de_xb = -(c * x[..., State.XDOT] + s * x[..., State.YDOT])
+            de_yb = -(-s * x[..., State.XDOT] + c * x[..., State.YDOT])
+        else:
+            de_xb = c * de_x + s * de_y + psi_dot * e_yb           # time derivative of (4.3)
+            de_yb = -s * de_x + c * de_y - psi_dot * e_xb
         theta_ref = np.clip(kp_xy * e_xb + kd_xy * de_xb, -lim.tilt_ref_max, lim.tilt_ref_max)      # (4.5)
         phi_ref = np.clip(-(kp_xy * e_yb + kd_xy * de_yb), -lim.tilt_ref_max, lim.tilt_ref_max)    # (4.4), sign: see module doc
 
@@ -148,14 +170,17 @@ class CascadePD:
         self._prev_att_ref = att_ref
         e_phi = phi_ref - x[..., State.PHI]                        # (4.7)
         e_theta = theta_ref - x[..., State.THETA]                  # (4.9)
-        de_phi = d_att_ref[..., 0] - rates[..., 0]
-        de_theta = d_att_ref[..., 1] - rates[..., 1]
+        if on_measurement:
+            de_phi, de_theta = -rates[..., 0], -rates[..., 1]
+        else:
+            de_phi = d_att_ref[..., 0] - rates[..., 0]
+            de_theta = d_att_ref[..., 1] - rates[..., 1]
         u2 = kp_att * e_phi + kd_att * de_phi                      # (4.6)
         u3 = kp_att * e_theta + kd_att * de_theta                  # (4.8)
 
         # altitude (4.10)-(4.11) and yaw (4.12)-(4.13)
         e_z = ref[State.Z] - x[..., State.Z]
-        de_z = ref[State.ZDOT] - x[..., State.ZDOT]
+        de_z = -x[..., State.ZDOT] if on_measurement else ref[State.ZDOT] - x[..., State.ZDOT]
         tilt = np.cos(x[..., State.PHI]) * np.cos(x[..., State.THETA])
         u1 = (p.m * p.g + kp_z * e_z + kd_z * de_z) / tilt          # (4.10)
         e_psi = wrap_to_pi(ref[State.PSI] - psi)                    # (4.13)

@@ -64,6 +64,8 @@ N_MEAS = len(MEASURED_STATES)
 
 #: Thesis eq. (4.79): diagonal of the per-sample process-noise covariance Q_xi (state^2 units).
 THESIS_Q_XI_DIAG = (0.05, 0.02, 0.02, 0.02, 5.0, 5.0, 0.02, 0.02, 0.0002, 0.02, 0.02, 0.0002)
+#: How Q of :class:`EKFSettings` is read: per sample (as used, whatever T) or per second (Q_d = Q T).
+Q_TIME_BASES = ("sample", "second")
 #: Thesis eq. (4.79): diagonal of the measurement-noise covariance R_v [m^2, m^2, m^2, rad^2, rad^2, rad^2].
 THESIS_R_V_DIAG = (3.5, 2.0, 2.0, 1e-6, 1e-6, 5e-5)
 #: Thesis eq. (4.79): diagonal of the initial estimation-error covariance P_0 = 0.001 I.
@@ -90,7 +92,8 @@ class EKFSettings:
         (the control period of the closed loop)
     Q : per-sample process-noise covariance Q_xi of (4.65)/(4.70), 12 diagonal entries or a 12x12 PSD
         matrix, in squared state units per sample (m^2, m^2/s^2, rad^2, rad^2/s^2).  The thesis's values were
-        tuned at its own (unstated) sampling time and are used unchanged whatever ``dt``.
+        tuned at its own (unstated) sampling time and are used unchanged whatever ``dt`` (``q_time_basis``
+        ``'sample'``), or read as a covariance per second, giving Q_d = Q dt per sample (``'second'``).
     R : measurement-noise covariance R_v of (4.71), 6 diagonal entries or a 6x6 PD matrix, order of (3.29),
         [m^2, m^2, m^2, rad^2, rad^2, rad^2]
     P0 : initial estimation-error covariance, 12 diagonal entries or 12x12 PD
@@ -100,6 +103,7 @@ class EKFSettings:
     substeps : integration sub-steps per sample of the prediction model
     partial_updates : fuse the finite components of a measurement that has some NaN/inf components (else
         skip the whole measurement)
+    q_time_basis : ``'sample'`` (default) or ``'second'``: see ``Q``; :attr:`Q_per_sample` is what (4.70) adds
 
     The matrices are stored as read-only ``(n, n)`` arrays.
     """
@@ -112,6 +116,7 @@ class EKFSettings:
     method: str = "euler"
     substeps: int = 1
     partial_updates: bool = True
+    q_time_basis: str = "sample"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dt", positive("EKFSettings.dt", self.dt))
@@ -126,6 +131,13 @@ class EKFSettings:
         object.__setattr__(self, "substeps", positive_int("EKFSettings.substeps", self.substeps))
         if not isinstance(self.partial_updates, (bool, np.bool_)):
             raise ValueError(f"EKFSettings.partial_updates must be a bool, got {self.partial_updates!r}")
+        if self.q_time_basis not in Q_TIME_BASES:
+            raise ValueError(f"EKFSettings.q_time_basis must be one of {Q_TIME_BASES}, got {self.q_time_basis!r}")
+
+    @property
+    def Q_per_sample(self) -> np.ndarray:
+        """The process-noise covariance added per prediction in (4.70): Q, or Q dt when Q is per second."""
+        return self.Q if self.q_time_basis == "sample" else self.Q * self.dt
 
     @classmethod
     def thesis_4_79(cls, dt: float, **overrides) -> "EKFSettings":
@@ -359,7 +371,7 @@ class EKF:
         if abs(x_next[State.THETA]) >= THETA_SINGULAR:
             raise SingularityError(f"EKF estimate reached the Euler-angle singularity (theta_hat = "
                                    f"{x_next[State.THETA]:.4f} rad)")
-        self.P = _check_spd("P", Phi @ self.P @ Phi.T + self.settings.Q, "prediction (4.70)")
+        self.P = _check_spd("P", Phi @ self.P @ Phi.T + self.settings.Q_per_sample, "prediction (4.70)")
         self.x = x_next
         self.counters["ekf_predictions"] += 1
 

@@ -111,7 +111,7 @@ class Result:
 def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: float,
                     params: QuadParams = QuadParams(), substeps: int | None = None, estimator=None, noise=None,
                     rng: np.random.Generator | None = None, record_signals: bool = False,
-                    meta: dict | None = None, faults=None) -> Result:
+                    meta: dict | None = None, faults=None, integrator: str = "rk4") -> Result:
     """Simulate ``controller`` on the plant from ``x0`` for ``t_final`` seconds with control period ``dt``.
 
     Parameters
@@ -126,10 +126,12 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     faults : optional :class:`quadlib.simulation.faults.FaultSchedule` (or iterable of faults, all with ``agent=None``);
         measurement faults need ``estimator`` and ``noise``.  The flags go to ``Result.fault_flags``, the
         counts to ``Result.counters`` (all ``fault_*`` counters, zeros included, whenever ``faults`` is non-empty)
+    integrator : plant integrator, ``'rk4'`` or ``'euler'`` (the thesis's (4.49)), see
+        :func:`quadlib.vehicle.model.plant_step`
     """
     t_final = positive("t_final", t_final)
     dt = positive("dt", dt)
-    substeps = plant_substeps(dt) if substeps is None else positive_int("substeps", substeps)
+    substeps = plant_substeps(dt, integrator) if substeps is None else positive_int("substeps", substeps)
     x = finite_array("x0", x0).copy()
     if x.shape[-1:] != (N_STATES,) or x.ndim > 2:
         raise ValueError(f"x0 must have shape (12,) or (B, 12), got {x.shape}")
@@ -178,7 +180,7 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
         if record_signals:
             for key, val in controller.signals.items():
                 signals.setdefault(key, []).append(val)
-        x = plant_step(x, us[k], dt, params, substeps)
+        x = plant_step(x, us[k], dt, params, substeps, integrator)
         if noise is not None:
             x = noise.disturb(x, dt, rng)
         xs[k + 1] = x
@@ -197,6 +199,8 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
     if len(schedule):
         counters.update(injector.counters)
     run_meta = {"dt": dt, "t_final": t_final, "substeps": substeps, "n_steps": n_steps}
+    if integrator != "rk4":
+        run_meta["integrator"] = integrator
     if len(schedule):
         run_meta["faults"] = schedule.describe()
     run_meta.update(meta or {})

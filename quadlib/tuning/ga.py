@@ -2,14 +2,16 @@
 
 The search variable is the 12-gain vector Theta of (4.14) reduced by the symmetry of section 4.2.1.2
 (k_x = k_y, k_phi = k_theta) to 8 free gains.  The cost is J_G = J_x + J_y + J_z + J_phi + J_theta + J_psi
-with the ISE/ISC weights w1 + w2 = 1.  The GA itself is pymoo's single-objective ``GA`` (tournament
-selection, simulated-binary crossover, polynomial mutation, elitist survival), seeded through its own
-``numpy.random.Generator``.  Each generation's whole population is simulated in ONE vectorised closed-loop
-pass (the PD controller and the plant broadcast over a batch of quadrotors).
+with the ISE/ISC weights w1 + w2 = 1.  The minimiser is chosen by :class:`quadlib.tuning.optimizers.SearchSettings`
+(pymoo's GA as first used, a log-scaled GA, or CMA-ES; compared at the thesis's budget by
+``python -m quadlib bench ga``), seeded through the run's own generator.  Each generation's whole population
+is simulated in ONE vectorised closed-loop pass (the PD controller and the plant broadcast over a batch).
 
 Choices the thesis leaves open (also in ``quadlib.reproduction.choices``): w1 = 0.9, w2 = 0.1; the thrust ISC term
-penalises the corrective thrust u1 - m g (the hover thrust m g is a constant no gain can change, and would
-otherwise dominate J_G); the integrals are Riemann sums over the control samples.
+penalises the corrective thrust u1 - m g (``thrust_cost='corrective'``: the hover thrust m g is a constant no
+gain can change, and would otherwise dominate J_G) or, literally as (4.17) prints it, u1 itself
+(``thrust_cost='literal'``, the ``as_run`` profile, with w2 inferred by :func:`infer_w2`); the integrals are
+Riemann sums over the control samples.
 """
 from __future__ import annotations
 
@@ -17,22 +19,20 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pymoo.algorithms.soo.nonconvex.ga import GA
-from pymoo.core.callback import Callback
-from pymoo.core.problem import Problem
-from pymoo.optimize import minimize
-from tqdm.auto import tqdm
 
-from quadlib.control.pd import FREE_GAIN_NAMES, CascadePD, PDGains
+from quadlib.control.pd import FREE_GAIN_NAMES, PD_DERIVATIVES, CascadePD, PDGains
 from quadlib.core.validate import finite_array, positive, positive_int
 from quadlib.simulation.closed_loop import run_closed_loop
-from quadlib.vehicle.model import SingularityError
+from quadlib.tuning.optimizers import SearchResult, SearchSettings, minimize_box
+from quadlib.vehicle.model import PLANT_INTEGRATORS, SingularityError
 from quadlib.vehicle.params import InputLimits, QuadParams
 
 #: Per-axis cost names of (4.15)-(4.20).
 COST_TERMS = ("J_x", "J_y", "J_z", "J_phi", "J_theta", "J_psi")
 #: Cost given to a gain set whose closed loop diverges (documented penalty, never silently dropped).
 DIVERGED_COST = 1.0e6
+#: Thrust ISC terms of (4.17): the corrective thrust u1 - m g (ours) or u1 itself (as printed).
+THRUST_COSTS = ("corrective", "literal")
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,11 @@ class GAConfig:
     dt : PD control period [s]
     lower, upper : search box of the 8 free gains, order of ``quadlib.control.pd.FREE_GAIN_NAMES``
     seed : seed of the GA's random generator
+    thrust_cost : ISC term of (4.17), one of :data:`THRUST_COSTS`
+    pd_derivative : where the PD's D terms act (``quadlib.control.pd.PD_DERIVATIVES``)
+    plant_integrator : plant of the simulated closed loop (``quadlib.vehicle.model.PLANT_INTEGRATORS``)
+    search : the minimiser (:class:`quadlib.tuning.optimizers.SearchSettings`); the budget is
+        ``generations * population`` cost evaluations whatever the method
     """
 
     generations: int = 15
@@ -58,9 +63,19 @@ class GAConfig:
     lower: tuple = (0.01, 0.01, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
     upper: tuple = (2.0, 2.0, 20.0, 5.0, 20.0, 5.0, 20.0, 5.0)
     seed: int = 0
+    thrust_cost: str = "corrective"
+    pd_derivative: str = "error"
+    plant_integrator: str = "rk4"
+    search: SearchSettings = SearchSettings()
 
     def __post_init__(self) -> None:
         validate_ga_settings(self, "GAConfig", len(FREE_GAIN_NAMES), "section 4.2.3.1")
+        for name, allowed in (("thrust_cost", THRUST_COSTS), ("pd_derivative", PD_DERIVATIVES),
+                              ("plant_integrator", PLANT_INTEGRATORS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"GAConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not isinstance(self.search, SearchSettings):
+            raise ValueError(f"GAConfig.search must be a SearchSettings, got {type(self.search).__name__}")
 
 
 def validate_ga_settings(cfg, name: str, n_gains: int, section: str) -> None:
@@ -103,24 +118,27 @@ def cost_terms(gains, reference, x0, config: GAConfig, params: QuadParams = Quad
 
 
 def _simulate_costs(g, reference, x0_batch, config, params, limits) -> np.ndarray:
-    pd = CascadePD(g, reference, config.dt, params, limits)
+    pd = CascadePD(g, reference, config.dt, params, limits, derivative=config.pd_derivative)
     with np.errstate(over="raise", invalid="raise"):
-        res = run_closed_loop(pd, reference, x0_batch, config.t_final, config.dt, params, record_signals=True)
+        res = run_closed_loop(pd, reference, x0_batch, config.t_final, config.dt, params, record_signals=True,
+                              integrator=config.plant_integrator)
     s = res.signals
+    thrust_offset = params.hover_thrust if config.thrust_cost == "corrective" else 0.0
     return ise_isc_terms((s["e_xb"], s["e_yb"], s["e_z"], s["e_phi"], s["e_theta"], s["e_psi"]), s["u"],
-                         config.dt, config.w1, config.w2, params.hover_thrust)
+                         config.dt, config.w1, config.w2, thrust_offset)
 
 
-def ise_isc_terms(errors, u, dt: float, w1: float, w2: float, hover_thrust: float) -> np.ndarray:
+def ise_isc_terms(errors, u, dt: float, w1: float, w2: float, thrust_offset: float) -> np.ndarray:
     """The six weighted ISE/ISC integrals of (4.15)-(4.20) (leader) or (5.43)-(5.48) (followers).
 
     ``errors``: the six error signals (K, B) in the order x, y, z, phi, theta, yaw (for the followers the
     x/y entries are the velocity errors and the yaw entry the yaw-rate error); ``u``: inputs (K, B, 4) [N, N m];
-    ``dt`` [s].  The x and y terms are pure ISE; the others add the ISC of their input (the thrust counted
-    from the hover thrust, see the module docstring).  Returns (B, 6); non-finite terms -> DIVERGED_COST.
+    ``dt`` [s].  The x and y terms are pure ISE; the others add the ISC of their input, the thrust counted
+    from ``thrust_offset`` [N] (the hover thrust m g for the corrective thrust, 0 for (4.17) as printed).
+    Returns (B, 6); non-finite terms -> DIVERGED_COST.
     """
     e_x, e_y, e_z, e_phi, e_theta, e_yaw = errors
-    corrective_thrust = u[..., 0] - hover_thrust
+    corrective_thrust = u[..., 0] - thrust_offset
     terms = np.stack([
         w1 * np.sum(e_x ** 2, axis=0) * dt,                                             # (4.15) / (5.43)
         w1 * np.sum(e_y ** 2, axis=0) * dt,                                             # (4.16) / (5.44)
@@ -138,62 +156,39 @@ def total_cost(gains, reference, x0, config: GAConfig, params: QuadParams = Quad
     return cost_terms(gains, reference, x0, config, params, limits).sum(axis=-1)
 
 
-class _BatchProblem(Problem):
-    """A pymoo problem whose cost is evaluated for the whole population in one call."""
+def infer_w2(gains, reference, x0, config: GAConfig, target_cost: float, params: QuadParams = QuadParams(),
+             limits: InputLimits = InputLimits()) -> float:
+    """The ISC weight w2 (with w1 = 1 - w2) at which ``gains`` score J_G = ``target_cost`` under ``config``.
 
-    def __init__(self, batch_cost, lower, upper):
-        super().__init__(n_var=len(lower), n_obj=1, xl=np.asarray(lower, float), xu=np.asarray(upper, float))
-        self._batch_cost = batch_cost
-        self.n_simulations = 0
+    J_G is linear in w2: J_G = ISE + w2 (ISC - ISE), ISE and ISC the unweighted sums of (4.15)-(4.20); so
+    w2 = (target - ISE) / (ISC - ISE).  Used with the Table 4.3 gains and min J_G = 1.2821 (the ONE parameter
+    the ``as_run`` profile fits to a printed number).  Raises ``ValueError`` if no w2 in [0, 1] gives the target.
+    """
+    from dataclasses import replace
 
-    def _evaluate(self, X, out, *args, **kwargs):
-        out["F"] = np.asarray(self._batch_cost(X), dtype=float).reshape(-1, 1)
-        self.n_simulations += X.shape[0]
-
-
-class _History(Callback):
-    def __init__(self, progress):
-        super().__init__()
-        self.progress = progress
-        self.best_per_generation: list[float] = []
-        self.initial_population_costs: np.ndarray | None = None
-
-    def notify(self, algorithm):
-        F = algorithm.pop.get("F")[:, 0]
-        if self.initial_population_costs is None:
-            self.initial_population_costs = F.copy()
-        self.best_per_generation.append(float(algorithm.opt.get("F")[0, 0]))
-        self.progress.update(1)
-        self.progress.set_postfix(best=f"{self.best_per_generation[-1]:.4g}")
+    g = finite_array("gains", gains.as_array() if isinstance(gains, PDGains) else gains, (len(FREE_GAIN_NAMES),))
+    target = positive("target_cost", target_cost)
+    ise = float(total_cost(g, reference, x0, replace(config, w1=1.0, w2=0.0), params, limits)[0])
+    isc = float(total_cost(g, reference, x0, replace(config, w1=0.0, w2=1.0), params, limits)[0])
+    if isc == ise:
+        raise ValueError("ISE equals ISC: J_G does not depend on w2")
+    w2 = (target - ise) / (isc - ise)
+    if not 0.0 <= w2 <= 1.0:
+        raise ValueError(f"no w2 in [0, 1] gives J_G = {target} (ISE = {ise:.6g}, ISC = {isc:.6g}, w2 = {w2:.6g})")
+    return float(w2)
 
 
-@dataclass
-class GASearch:
-    """Outcome of :func:`run_ga`: best point, its cost, best cost per generation, initial population's best."""
-
-    x: np.ndarray
-    cost: float
-    best_per_generation: list[float]
-    initial_population_best: float
-    n_evaluations: int
+#: Outcome of :func:`run_ga` (kept under its first name for callers).
+GASearch = SearchResult
 
 
 def run_ga(batch_cost, lower, upper, generations: int, population: int, seed: int,
-           progress: bool = True, desc: str = "GA generations") -> GASearch:
-    """Minimise ``batch_cost(X: (B, n)) -> (B,)`` over the box [lower, upper] with pymoo's GA.
-
-    Deterministic for a given ``seed`` (pymoo draws from its own ``numpy.random.Generator``).
-    """
-    problem = _BatchProblem(batch_cost, lower, upper)
-    algorithm = GA(pop_size=population, eliminate_duplicates=True)
-    with tqdm(total=generations, desc=desc, disable=not progress) as bar:
-        history = _History(bar)
-        res = minimize(problem, algorithm, ("n_gen", generations), seed=seed,
-                       callback=history, verbose=False, copy_algorithm=False)
-    return GASearch(x=np.asarray(res.X, dtype=float), cost=float(np.asarray(res.F).ravel()[0]),
-                    best_per_generation=history.best_per_generation,
-                    initial_population_best=float(np.min(history.initial_population_costs)),
-                    n_evaluations=problem.n_simulations)
+           progress: bool = True, desc: str = "GA generations",
+           search: SearchSettings = SearchSettings()) -> SearchResult:
+    """Minimise ``batch_cost(X: (B, n)) -> (B,)`` over the box [lower, upper] in ``generations * population``
+    evaluations with the minimiser ``search`` (deterministic for a given ``seed``)."""
+    return minimize_box(batch_cost, lower, upper, positive_int("generations", generations) * population,
+                        population, seed, search, progress, desc)
 
 
 @dataclass
@@ -212,16 +207,19 @@ class GAResult:
     initial_population_best: float
     n_simulations: int
     config: Any = field(repr=False)
+    best_by_evaluation: list = field(default_factory=list, repr=False)
 
 
 def tune_pd(reference, x0, config: GAConfig = GAConfig(), params: QuadParams = QuadParams(),
             limits: InputLimits = InputLimits(), progress: bool = True) -> GAResult:
     """Run the GA of section 4.2.3 and return the best gains (deterministic for a given ``config.seed``)."""
     search = run_ga(lambda X: total_cost(X, reference, x0, config, params, limits),
-                    config.lower, config.upper, config.generations, config.population, config.seed, progress)
+                    config.lower, config.upper, config.generations, config.population, config.seed, progress,
+                    search=config.search)
     best = PDGains.from_array(search.x)
     terms = cost_terms(best.as_array(), reference, x0, config, params, limits)[0]
     return GAResult(gains=best, cost=float(terms.sum()), cost_terms=dict(zip(COST_TERMS, map(float, terms))),
                     best_per_generation=search.best_per_generation,
                     initial_population_best=search.initial_population_best,
-                    n_simulations=search.n_evaluations, config=config)
+                    n_simulations=search.n_evaluations, config=config,
+                    best_by_evaluation=search.best_by_evaluation)

@@ -182,21 +182,38 @@ def discrete_dynamics(params: QuadParams = QuadParams(), dt: float = 0.05, metho
 
 #: Largest plant integration step [s]; a control period is split into ceil(dt / PLANT_MAX_STEP) RK4 steps.
 PLANT_MAX_STEP = 0.01
+#: Plant integrators: ``'rk4'`` (ours: RK4 sub-steps of at most PLANT_MAX_STEP) or ``'euler'`` (the thesis's
+#: simulation, (4.49): the real state X(k) = f(X(k-1), U(k-1)) is one explicit Euler step (4.47) per period).
+PLANT_INTEGRATORS = ("rk4", "euler")
 
 
-def plant_substeps(dt: float) -> int:
-    """Number of RK4 sub-steps the plant takes in one control period ``dt`` [s]."""
-    return max(1, int(np.ceil(positive("dt", dt) / PLANT_MAX_STEP - 1e-9)))
+def plant_substeps(dt: float, integrator: str = "rk4") -> int:
+    """Number of sub-steps the plant takes in one control period ``dt`` [s] (1 for the Euler plant (4.49))."""
+    dt = positive("dt", dt)
+    _check_integrator(integrator)
+    if integrator == "euler":
+        return 1
+    return max(1, int(np.ceil(dt / PLANT_MAX_STEP - 1e-9)))
 
 
-def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, substeps: int | None = None) -> np.ndarray:
-    """Integrate the plant over one control period ``dt`` [s] with RK4 sub-steps (zero-order-hold input).
+def _check_integrator(integrator: str) -> None:
+    if integrator not in PLANT_INTEGRATORS:
+        raise ValueError(f"integrator must be one of {PLANT_INTEGRATORS}, got {integrator!r}")
 
-    ``substeps`` defaults to :func:`plant_substeps`.  Works on one state ``(12,)`` or a batch ``(B, 12)``
-    (the CasADi function built from (3.30) is evaluated column-wise).  Raises :class:`SingularityError` if
-    the pitch angle reaches the Euler singularity and ``FloatingPointError`` on a non-finite state.
+
+def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, substeps: int | None = None,
+               integrator: str = "rk4") -> np.ndarray:
+    """Integrate the plant over one control period ``dt`` [s] (zero-order-hold input).
+
+    ``integrator='rk4'`` (default): RK4 sub-steps, ``substeps`` defaulting to :func:`plant_substeps`.
+    ``integrator='euler'``: explicit Euler, X(k+1) = X(k) + T F(X(k), U(k)) of (4.47), as the thesis's
+    simulation (4.49) (one step per period unless ``substeps`` says otherwise).  Works on one state ``(12,)``
+    or a batch ``(B, 12)`` (the CasADi function built from (3.30) is evaluated column-wise).  Raises
+    :class:`SingularityError` if the pitch angle reaches the Euler singularity and ``FloatingPointError`` on
+    a non-finite state.
     """
-    step = discrete_dynamics(params, float(dt), "rk4", substeps or plant_substeps(dt))
+    _check_integrator(integrator)
+    step = discrete_dynamics(params, float(dt), integrator, substeps or plant_substeps(dt, integrator))
     x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T)).T.reshape(np.shape(x))
     if np.any(np.abs(x_next[..., State.THETA]) >= THETA_SINGULAR):
         raise SingularityError(

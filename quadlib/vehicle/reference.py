@@ -22,33 +22,41 @@ class YawSquareWave:
     """Square yaw reference psi_ref(t) [rad] of section 4.5.
 
     The thesis calls psi_ref "a square signal" without amplitude or period (our choice, documented in
-    ``quadlib.reproduction.choices``): ``high`` for the first half of each period, ``low`` for the second half.
+    ``quadlib.reproduction.choices``): ``high`` for the first half of each period, ``low`` for the second half,
+    the first period starting at ``first_step`` (``low`` before it).
 
     Attributes
     ----------
     high, low : the two levels [rad]
     period : full period [s]
+    first_step : time of the first step from ``low`` to ``high`` [s] (0: the wave starts high at t = 0; the
+        ``as_run`` profile uses 1 s, the default step time of a Simulink Step block)
     """
 
     high: float = 0.5
     low: float = 0.0
     period: float = 20.0
+    first_step: float = 0.0
 
     def __post_init__(self) -> None:
         finite_scalar("YawSquareWave.high", self.high)
         finite_scalar("YawSquareWave.low", self.low)
         positive("YawSquareWave.period", self.period)
+        if finite_scalar("YawSquareWave.first_step", self.first_step) < 0:
+            raise ValueError(f"YawSquareWave.first_step must be >= 0 [s], got {self.first_step}")
         if abs(self.high) >= np.pi or abs(self.low) >= np.pi:
             raise ValueError(f"YawSquareWave levels must lie in (-pi, pi), got high={self.high}, low={self.low}")
 
     def __call__(self, t) -> np.ndarray:
-        t = np.asarray(t, dtype=float)
+        t = np.asarray(t, dtype=float) - self.first_step
         first_half = np.mod(t, self.period) < 0.5 * self.period
-        return np.where(first_half, self.high, self.low)
+        return np.where((t >= 0) & first_half, self.high, self.low)
 
     def switch_times(self, t_final: float) -> np.ndarray:
-        """Times (0, t_final] at which the level changes [s]."""
-        return np.arange(0.5 * self.period, t_final + 1e-12, 0.5 * self.period)
+        """Times (0, t_final] at which the level changes [s] (the first step included when first_step > 0)."""
+        half = 0.5 * self.period
+        times = self.first_step + half * np.arange(int(np.floor((t_final - self.first_step) / half + 1e-9)) + 1)
+        return times[times > 0]
 
 
 @dataclass(frozen=True)
