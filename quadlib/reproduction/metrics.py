@@ -126,7 +126,6 @@ def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: b
     tol = _T_EPS * max(1.0, abs(te))
     if window > te - t[0] + tol:
         raise ValueError(f"window={window} s is longer than the available span [{t[0]}, {te}] s")
-    mask = (t >= te - window - tol) & (t <= te + tol)
     e = y - y_ref
     if angular:
         e = wrap_to_pi(e)
@@ -134,7 +133,12 @@ def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: b
     if scale == 0.0:
         raise ValueError("y_ref is identically zero: the relative error of error_pct is undefined "
                          "(pass an explicit scale)")
-    return float(100.0 * np.sqrt(np.mean(e[mask] ** 2)) / scale)
+    return float(100.0 * _window_rms(t, e, window, te, tol) / scale)
+
+
+def _window_rms(t: np.ndarray, e: np.ndarray, window: float, te: float, tol: float) -> float:
+    mask = (t >= te - window - tol) & (t <= te + tol)
+    return float(np.sqrt(np.mean(e[mask] ** 2)))
 
 
 def settling_time(t, e, threshold: float = SETTLING_THRESHOLD, t_end: float | None = None) -> float:
@@ -184,6 +188,117 @@ def overshoot_pct(t, y, y_ref_level: float, y0: float, t_end: float | None = Non
     return float(info["Overshoot"])
 
 
+# --- candidate definitions, scored against the thesis (quadlib.reproduction.profiles) -------------------------
+#
+# The thesis defines neither column, so each candidate below is a reading of "Error (%)" or "T_r(5%)" that a
+# MATLAB/Simulink user could have meant.  All take the error e (K,) (angles already wrapped), the reference
+# y_ref (K,) on the sample times t (K,), and ``scale``, a constant normaliser replacing the reference where it
+# is identically zero (the followers' yaw).
+
+def _normaliser(name: str, value: float) -> float:
+    if not np.isfinite(value) or value == 0.0:
+        raise ValueError(f"{name} of the reference is {value}: the relative error is undefined (pass a scale)")
+    return float(value)
+
+
+def error_last_window_rms(t, e, y_ref, window: float = DEFAULT_WINDOW_S, scale: float | None = None) -> float:
+    """Ours: 100 RMS(e) over the final ``window`` seconds / max|y_ref| (see :func:`error_pct`)."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    return error_pct(t, e + y_ref, y_ref, window, scale=scale)
+
+
+def error_whole_run_rms(t, e, y_ref, window: float | None = None, scale: float | None = None) -> float:
+    """100 RMS(e) over the whole run / max|y_ref| (``window`` unused)."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    norm = _normaliser("max|y_ref|", float(np.max(np.abs(y_ref))) if scale is None else positive("scale", scale))
+    return float(100.0 * np.sqrt(np.mean(e ** 2)) / norm)
+
+
+def error_whole_run_mean_abs(t, e, y_ref, window: float | None = None, scale: float | None = None) -> float:
+    """100 mean|e| over the whole run / max|y_ref| (``window`` unused)."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    norm = _normaliser("max|y_ref|", float(np.max(np.abs(y_ref))) if scale is None else positive("scale", scale))
+    return float(100.0 * np.mean(np.abs(e)) / norm)
+
+
+def error_norm_relative(t, e, y_ref, window: float | None = None, scale: float | None = None) -> float:
+    """100 ||e||_2 / ||y_ref||_2 over the whole run (MATLAB's ``norm(e)/norm(ref)``; with ``scale``,
+    ||y_ref|| is replaced by scale sqrt(K))."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    ref_rms = float(np.sqrt(np.mean(y_ref ** 2))) if scale is None else positive("scale", scale)
+    return float(100.0 * np.sqrt(np.mean(e ** 2)) / _normaliser("RMS(y_ref)", ref_rms))
+
+
+def error_end_relative(t, e, y_ref, window: float | None = None, scale: float | None = None) -> float:
+    """The relative error at the end of the run: 100 |e(t_f)| / |y_ref(t_f)| (``window`` unused)."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    norm = _normaliser("|y_ref(t_f)|", abs(float(y_ref[-1])) if scale is None else positive("scale", scale))
+    return float(100.0 * abs(e[-1]) / norm)
+
+
+def _last_exit(t: np.ndarray, outside: np.ndarray) -> float:
+    """Time from t[0] to the first sample after the last one flagged ``outside`` (0 if none, inf if the last)."""
+    idx = np.flatnonzero(outside)
+    if idx.size == 0:
+        return 0.0
+    if idx[-1] == t.size - 1:
+        return math.inf
+    return float(t[idx[-1] + 1] - t[0])
+
+
+def settling_peak_fraction(t, e, y_ref, threshold: float = SETTLING_THRESHOLD, scale: float | None = None) -> float:
+    """Ours: |e| stays below ``threshold`` x its peak (see :func:`settling_time`; ``y_ref``, ``scale`` unused)."""
+    return settling_time(t, e, threshold)
+
+
+def settling_relative_reference(t, e, y_ref, threshold: float = SETTLING_THRESHOLD,
+                                scale: float | None = None) -> float:
+    """French 'temps de reponse a 5 %' on the relative error: the time after which
+    |e(t)| <= threshold |y_ref(t)| for good (last sample with |e| > threshold |y_ref| plus one sample);
+    ``scale`` replaces |y_ref(t)| by a constant."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    band = threshold * (np.abs(y_ref) if scale is None else positive("scale", scale))
+    return _last_exit(t, np.abs(e) > band)
+
+
+def settling_final_reference(t, e, y_ref, threshold: float = SETTLING_THRESHOLD,
+                             scale: float | None = None) -> float:
+    """Classical settling band around the final value: last time |e(t)| > threshold |y_ref(t_f)| (plus one
+    sample); ``scale`` replaces |y_ref(t_f)|."""
+    t = _time_vector(t)
+    e, y_ref = _signal("e", e, t), _signal("y_ref", y_ref, t)
+    band = threshold * (abs(float(y_ref[-1])) if scale is None else positive("scale", scale))
+    return _last_exit(t, np.abs(e) > band)
+
+
+#: Candidate definitions of the Error (%) column, by name ("last_window_rms" is ours, the as_written one).
+ERROR_DEFINITIONS = {
+    "last_window_rms": error_last_window_rms,
+    "whole_run_rms": error_whole_run_rms,
+    "whole_run_mean_abs": error_whole_run_mean_abs,
+    "norm_relative": error_norm_relative,
+    "end_relative": error_end_relative,
+}
+#: Candidate definitions of the T_r(5%) column, by name ("peak_fraction" is ours, the as_written one).
+SETTLING_DEFINITIONS = {
+    "peak_fraction": settling_peak_fraction,
+    "relative_reference": settling_relative_reference,
+    "final_reference": settling_final_reference,
+}
+
+
+def _definition(kind: str, name: str, table: dict):
+    if name not in table:
+        raise ValueError(f"{kind} must be one of {sorted(table)}, got {name!r}")
+    return table[name]
+
+
 # --- tables from a closed-loop Result ----------------------------------------------------------------------
 
 def _state_index(name) -> State:
@@ -218,34 +333,43 @@ def _result_arrays(result, need_estimate: bool = False):
 def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window: float | None = None,
                    yaw_switch_times: Iterable[float] | None = None,
                    threshold: float = SETTLING_THRESHOLD,
-                   preview_s: float = 0.0) -> dict[str, dict[str, float | None]]:
+                   preview_s: float = 0.0, error_definition: str = "last_window_rms",
+                   settling_definition: str = "peak_fraction",
+                   yaw_step_time: float = 0.0) -> dict[str, dict[str, float | None]]:
     """Error (%), T_r(5%) [s] and Overshoot (%) per axis, structured like reported.json's tables.
 
     Returns ``{axis: {"error_pct": float, "tr5_s": float, "overshoot_pct": float | None}}``.
 
-    * x, y, z (and any other non-yaw state): Error over the final ``window`` seconds of the run, T_r over
-      the whole run, overshoot ``None``.
+    * x, y, z (and any other non-yaw state): Error and T_r over the whole run, overshoot ``None``.
     * psi with ``yaw_switch_times`` (e.g. ``reference.yaw.switch_times(t_final)``): all three metrics on the
-      first yaw step, the samples with t < first switch: T_r and overshoot over it (step from the initial
-      yaw to the first reference level), Error over its final ``min(window, half the step)`` seconds (the
-      yaw's steady state; a window containing a later switch would measure the next step's transient).
+      first yaw step, made at ``yaw_step_time`` [s] (0, or the delayed step of the ``as_run`` profile) and
+      held until the next switch: the samples with t < that switch.  T_r is counted from t[0] (the run's
+      clock, as the thesis's 1.63 s hints), the overshoot on the step from the yaw at the step time to the
+      reference level, the Error on the segment (for ``last_window_rms`` over its final ``min(window, half the
+      step)`` seconds: a window containing a later switch would measure the next step's transient).
     * psi without switch times: like the other axes, plus the overshoot if the reference is constant and
       differs from the initial yaw (else ``None``).
 
-    ``window`` [s] defaults to ``min(DEFAULT_WINDOW_S, half the run)``.  Angle errors are wrapped.
+    ``error_definition`` / ``settling_definition``: names in :data:`ERROR_DEFINITIONS` /
+    :data:`SETTLING_DEFINITIONS` (default: ours).  ``window`` [s] defaults to ``min(DEFAULT_WINDOW_S, half the
+    run)``.  Angle errors are wrapped.
 
     ``preview_s`` [s]: how far ahead the controller sees the reference (the NMPC's horizon N T; 0 for the
     PD).  A controller with preview starts turning towards the NEXT yaw level ``preview_s`` before the
-    switch, so the first yaw step's segment ends ``preview_s`` before the first switch: the yaw metrics
+    switch, so the first yaw step's segment ends ``preview_s`` before the next switch: the yaw metrics
     measure the response to the step, not the anticipation of the next one.
     """
+    error_fn = _definition("error_definition", error_definition, ERROR_DEFINITIONS)
+    settling_fn = _definition("settling_definition", settling_definition, SETTLING_DEFINITIONS)
     t, x, x_ref = _result_arrays(result)
     duration = float(t[-1] - t[0])
     window = min(DEFAULT_WINDOW_S, 0.5 * duration) if window is None else positive("window", window)
+    step_time = finite_scalar("yaw_step_time", yaw_step_time)
     switches = np.sort(np.asarray(list(yaw_switch_times), dtype=float)) if yaw_switch_times is not None else np.zeros(0)
     if switches.size and not np.all(np.isfinite(switches)):
         raise ValueError("yaw_switch_times must be finite")
-    switches = switches[(switches > t[0] + _T_EPS) & (switches <= t[-1] + _T_EPS)]
+    step_tol = _T_EPS * max(1.0, abs(step_time))
+    switches = switches[(switches > max(t[0], step_time) + step_tol) & (switches <= t[-1] + _T_EPS)]
     table: dict[str, dict[str, float | None]] = {}
     for axis in axes:
         i = _state_index(axis)
@@ -261,18 +385,20 @@ def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window:
                 raise ValueError(f"preview_s must be a finite number >= 0 [s], got {preview_s!r}")
             seg_end = switches[0] - preview_s
             seg = t < seg_end - _T_EPS * max(1.0, abs(seg_end))
+            step = seg & (t >= step_time - step_tol)
             ts, ys, yrs, es = t[seg], y[seg], y_ref[seg], e[seg]
-            if ts.size < 2:
-                raise ValueError(f"the first yaw step [t0, {seg_end}) holds fewer than 2 samples "
-                                 f"(first switch {switches[0]} s, preview {preview_s} s)")
-            w = min(window, 0.5 * float(ts[-1] - ts[0]))
-            err = error_pct(ts, ys, yrs, w, angular=True)
-            tr = settling_time(ts, es, threshold)
-            if np.ptp(yrs) == 0.0 and yrs[0] != ys[0]:
-                overshoot = overshoot_pct(ts, ys, float(yrs[0]), float(ys[0]))
+            if np.count_nonzero(step) < 2:
+                raise ValueError(f"the first yaw step [{step_time}, {seg_end}) holds fewer than 2 samples "
+                                 f"(next switch {switches[0]} s, preview {preview_s} s)")
+            w = min(window, 0.5 * float(t[step][-1] - t[step][0]))
+            err = error_fn(ts, es, yrs, w)
+            tr = settling_fn(ts, es, yrs, threshold)
+            y_step, yr_step = y[step], y_ref[step]
+            if np.ptp(yr_step) == 0.0 and yr_step[0] != y_step[0]:
+                overshoot = overshoot_pct(t[step], y_step, float(yr_step[0]), float(y_step[0]))
         else:
-            err = error_pct(t, y, y_ref, window, angular=angular)
-            tr = settling_time(t, e, threshold)
+            err = error_fn(t, e, y_ref, window)
+            tr = settling_fn(t, e, y_ref, threshold)
             if i == State.PSI and np.ptp(y_ref) == 0.0 and y_ref[0] != y[0]:
                 overshoot = overshoot_pct(t, y, float(y_ref[0]), float(y[0]))
         table[name] = {"error_pct": err, "tr5_s": tr, "overshoot_pct": overshoot}
@@ -324,18 +450,21 @@ def fraction_within_3sigma(result, states: Sequence = (State.X, State.Y, State.Z
 
 
 def follower_tracking_table(result, follower: int, window: float | None = None,
-                            threshold: float = SETTLING_THRESHOLD) -> dict[str, dict[str, float | None]]:
+                            threshold: float = SETTLING_THRESHOLD, error_definition: str = "last_window_rms",
+                            settling_definition: str = "peak_fraction") -> dict[str, dict[str, float | None]]:
     """Table 5.3/5.4 metrics of follower ``follower`` (1 = F1) of a
     :class:`quadlib.simulation.formation.FormationResult`.
 
     Axes x, y, z, psi (against the follower's reference: positions of (5.64), the leader's altitude and
     heading) and the velocity loops xdot, ydot (earth frame, against the formation controller's references)
     and psidot (the Euler yaw rate of (3.19) against psi'_ref of (5.25)).  Error (%) and T_r(5%) as in
-    :func:`tracking_table`; the yaw reference is identically 0 in the thesis scenario, so its Error (%) is
-    normalised by :data:`ANGLE_SCALE` instead of max|psi_ref|.  No overshoot (the thesis prints none).
+    :func:`tracking_table` (definitions by name); the yaw reference is identically 0 in the thesis scenario,
+    so it is normalised by :data:`ANGLE_SCALE` instead of the reference.  No overshoot (the thesis prints none).
     """
     from quadlib.vehicle.model import euler_rates
 
+    error_fn = _definition("error_definition", error_definition, ERROR_DEFINITIONS)
+    settling_fn = _definition("settling_definition", settling_definition, SETTLING_DEFINITIONS)
     t = _time_vector(result.t)
     i = int(follower)
     if not 1 <= i < result.x.shape[1]:
@@ -352,6 +481,6 @@ def follower_tracking_table(result, follower: int, window: float | None = None,
         angular = name == "psi"
         e = wrap_to_pi(y_ref - y) if angular else y_ref - y
         scale = ANGLE_SCALE if angular else None
-        table[name] = {"error_pct": error_pct(t, y, y_ref, window, angular=angular, scale=scale),
-                       "tr5_s": settling_time(t, e, threshold)}
+        table[name] = {"error_pct": error_fn(t, e, y_ref, window, scale=scale),
+                       "tr5_s": settling_fn(t, e, y_ref, threshold, scale=scale)}
     return table
