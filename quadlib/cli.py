@@ -14,7 +14,9 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("--only", nargs="+", metavar="NOTEBOOK", help="notebook names or number prefixes (01 ...)")
     rep.add_argument("--output-root", type=Path, default=None, help="folder receiving figures/ and results/")
     rep.add_argument("--reports-dir", type=Path, default=None, help="folder receiving executed notebooks and HTML")
-    bench = sub.add_parser("bench", help="NMPC backend and GA benchmark (writes results/bench.json)")
+    bench = sub.add_parser("bench", help="NMPC backend and GA benchmark (writes results/bench.json); "
+                                         "'bench ga': the PD tuners compared (results/ga_comparison.json)")
+    bench.add_argument("what", nargs="?", choices=("all", "ga"), default="all", help="which benchmark")
     bench.add_argument("--quick", action="store_true", help="short benchmark for CI")
     bench.add_argument("--output", type=Path, default=None, help="JSON file (default results/bench.json)")
     args = parser.parse_args(argv)
@@ -32,7 +34,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "bench":
         from quadlib.reproduction.bench import main as bench_main
+        from quadlib.reproduction.bench import main_ga
 
+        if args.what == "ga":
+            return main_ga(quick=args.quick, output=args.output)
         return bench_main(quick=args.quick, output=args.output)
     return 2
 

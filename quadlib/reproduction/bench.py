@@ -473,3 +473,28 @@ def main(quick: bool = False, output: Path | None = None) -> int:
     _print_tables(res)
     print(f"\nwrote {path}")
     return 0 if ok else 1
+
+
+def main_ga(quick: bool = False, output: Path | None = None, seeds: int = 5) -> int:
+    """``python -m quadlib bench ga``: the PD tuners at the thesis's budget (15 x 15) over ``seeds`` seeds,
+    written to ``results/ga_comparison.json`` (``quadlib.tuning.comparison.compare_tuners``).
+
+    Quick mode: 3 x 4 budget, 2 seeds, 2 s simulations (a smoke run of the same code).
+    """
+    from quadlib.core.paths import RESULTS_DIR
+    from quadlib.tuning.comparison import compare_tuners
+    from quadlib.tuning.ga import GAConfig
+
+    config = GAConfig(generations=3, population=4, t_final=2.0) if quick else GAConfig()
+    t0 = time.perf_counter()
+    res = compare_tuners(seeds=range(2 if quick else positive_int("seeds", seeds)), config=config)
+    res["mode"] = "quick" if quick else "full"
+    res["wall_time_s"] = time.perf_counter() - t0
+    path = write_json_atomic(res, Path(output) if output is not None else RESULTS_DIR / "ga_comparison.json")
+    print(f"Table 4.3 gains under the same cost: J_G = {res['thesis_gains_JG']:.4f}; "
+          f"budget {res['budget_evaluations']} evaluations, seeds {res['seeds']}")
+    for method, m in res["methods"].items():
+        print(f"  {method:8s} J_G mean {m['mean']:.4f} +- {m['std']:.4f} (min {m['min']:.4f}, max {m['max']:.4f}), "
+              f"{m['n_beating_thesis_gains']}/{len(m['final_JG'])} seeds at or below Table 4.3")
+    print(f"best: {res['best_method']}\nwrote {path}")
+    return 0

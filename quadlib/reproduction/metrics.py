@@ -341,9 +341,10 @@ def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window:
     Returns ``{axis: {"error_pct": float, "tr5_s": float, "overshoot_pct": float | None}}``.
 
     * x, y, z (and any other non-yaw state): Error and T_r over the whole run, overshoot ``None``.
-    * psi with ``yaw_switch_times`` (e.g. ``reference.yaw.switch_times(t_final)``): all three metrics on the
-      first yaw step, made at ``yaw_step_time`` [s] (0, or the delayed step of the ``as_run`` profile) and
-      held until the next switch: the samples with t < that switch.  T_r is counted from t[0] (the run's
+    * psi with ``yaw_switch_times`` (e.g. ``reference.yaw.switch_times(t_final)``) or a delayed first step:
+      all three metrics on the first yaw step, made at ``yaw_step_time`` [s] (0, or the delayed step of the
+      ``as_run`` profile) and held until the next switch: the samples with t < that switch (all of them if
+      the run ends first).  T_r is counted from t[0] (the run's
       clock, as the thesis's 1.63 s hints), the overshoot on the step from the yaw at the step time to the
       reference level, the Error on the segment (for ``last_window_rms`` over its final ``min(window, half the
       step)`` seconds: a window containing a later switch would measure the next step's transient).
@@ -380,11 +381,11 @@ def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window:
         if angular:
             e = wrap_to_pi(e)
         overshoot: float | None = None
-        if i == State.PSI and switches.size:
+        if i == State.PSI and (switches.size or step_time > t[0] + step_tol):
             if preview_s < 0 or not np.isfinite(preview_s):
                 raise ValueError(f"preview_s must be a finite number >= 0 [s], got {preview_s!r}")
-            seg_end = switches[0] - preview_s
-            seg = t < seg_end - _T_EPS * max(1.0, abs(seg_end))
+            seg_end = switches[0] - preview_s if switches.size else math.inf
+            seg = t < seg_end - _T_EPS * max(1.0, abs(seg_end)) if switches.size else np.ones(t.size, bool)
             step = seg & (t >= step_time - step_tol)
             ts, ys, yrs, es = t[seg], y[seg], y_ref[seg], e[seg]
             if np.count_nonzero(step) < 2:
