@@ -100,7 +100,7 @@ def test_yaw_settling_is_counted_from_t0_and_includes_the_delay():
     trs = []
     for step in (0.0, 1.0):
         profile = replace(P.AS_WRITTEN, t_final=8.0, yaw_first_step=step)
-        table = P.chapter4_table(profile, {"PD": P.run_chapter4(profile, "PD")})
+        table = P.profile_table(profile, "table_4_5_full_state", {"PD": P.run_chapter4(profile, "PD")})
         trs.append(table["PD"]["psi"]["tr5_s"])
         assert table["PD"]["psi"]["overshoot_pct"] is not None
     assert trs[1] - trs[0] == pytest.approx(1.0, abs=0.02)
@@ -186,9 +186,9 @@ def test_score_cells_counts_factor_2_and_median_log_distance():
 def test_as_run_reproduces_the_pd_altitude_cells():
     """The headline of the reconstruction: the PD z cells of Table 4.5 from the lag of a D term on -z'."""
     runs = {"PD": P.run_chapter4(P.AS_RUN, "PD")}
-    table = P.chapter4_table(P.AS_RUN, runs)["PD"]
+    table = P.profile_table(P.AS_RUN, "table_4_5_full_state", runs)["PD"]
     assert table["z"]["error_pct"] == pytest.approx(1.0992, rel=0.01)
     assert table["z"]["tr5_s"] == pytest.approx(4.45, abs=0.1)
     assert table["psi"]["tr5_s"] == pytest.approx(1.63, abs=0.05)
-    written = P.chapter4_table(P.AS_WRITTEN, {"PD": P.run_chapter4(P.AS_WRITTEN, "PD")})["PD"]
+    written = P.profile_table(P.AS_WRITTEN, "table_4_5_full_state", {"PD": P.run_chapter4(P.AS_WRITTEN, "PD")})["PD"]
     assert written["z"]["error_pct"] < 1e-3

@@ -6,9 +6,10 @@ with its evidence from the thesis (:data:`SWITCHES`); :func:`score_profile` meas
 chapter-4 tables come to the thesis's cells, and :func:`ablation` turns each switch off alone.  The runs use the
 Table 4.3 gains under both profiles, so that the profile, not the tuning, is what differs.
 
-The chapter-5 formation is not yet wired to the profile (``quadlib.simulation.formation`` and the followers'
-PD take no PD-derivative / plant-integrator option yet); :func:`follower_lag_pct` gives the analytic check of
-the followers' z cell meanwhile.
+The chapter-5 formation takes the profile's length, EKF tuning and metric definitions, but not yet its PD
+derivative and plant integrator (:data:`CHAPTER5_NOT_WIRED`: ``quadlib.simulation.formation`` and the
+followers' PD have no such option yet); :func:`follower_lag_pct` gives the analytic check of the followers' z
+cell meanwhile.
 """
 from __future__ import annotations
 
@@ -24,7 +25,9 @@ from quadlib.estimation.ekf import EKF, Q_TIME_BASES, EKFSettings
 from quadlib.estimation.noise import NoiseModel
 from quadlib.reproduction.metrics import ERROR_DEFINITIONS, SETTLING_DEFINITIONS, tracking_table
 from quadlib.reproduction.results import thesis_reported
+from quadlib.reproduction.metrics import follower_tracking_table
 from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.simulation.formation import FormationScenario, run_formation
 from quadlib.simulation.scenarios import chapter4_x0
 from quadlib.tuning.ga import THRUST_COSTS, GAConfig, infer_w2
 from quadlib.vehicle.model import PLANT_INTEGRATORS
@@ -33,8 +36,16 @@ from quadlib.vehicle.reference import Helix, YawSquareWave, chapter4_reference
 
 #: min J_G printed with Table 4.3 (section 4.5.1): the one number the as_run profile fits (w2).
 THESIS_MIN_JG = 1.2821
-#: Tables scored by default: the chapter-4 cells (Error %, T_r) of the full-state and EKF-based runs.
+#: The chapter-4 tables (Error %, T_r of the full-state and EKF-based runs) and whether their runs use the EKF.
 CHAPTER4_TABLES = ("table_4_5_full_state", "table_4_6_ekf")
+#: The chapter-5 tables (follower F1) and whether their runs use the EKF.
+CHAPTER5_TABLES = ("table_5_3_follower_full_state", "table_5_4_follower_ekf")
+_USES_EKF = {"table_4_5_full_state": False, "table_4_6_ekf": True,
+             "table_5_3_follower_full_state": False, "table_5_4_follower_ekf": True}
+#: The full-state tables (the 44 cells that do not depend on the unknown injected noise): scored by default.
+FULL_STATE_TABLES = ("table_4_5_full_state", "table_5_3_follower_full_state")
+#: Profile fields the chapter-5 formation does not take yet (its runs keep the as_written values).
+CHAPTER5_NOT_WIRED = ("pd_derivative", "plant_integrator")
 #: The scored metric columns (Overshoot is left out: the thesis prints it for psi only).
 SCORED_METRICS = ("error_pct", "tr5_s")
 
@@ -202,21 +213,35 @@ def run_chapter4(profile: Profile, controller: str, ekf: bool = False, gains: PD
                            meta=meta)
 
 
-def chapter4_runs(profile: Profile, tables=CHAPTER4_TABLES, seed: int = 0,
-                  nmpc_settings: NMPCSettings | None = None) -> dict[str, dict[str, Result]]:
-    """``{table key: {"PD": Result, "NMPC": Result}}`` for the chapter-4 tables asked for."""
-    ekf_of = {"table_4_5_full_state": False, "table_4_6_ekf": True}
-    unknown = set(tables) - set(ekf_of)
+def run_chapter5(profile: Profile, controller: str, ekf: bool = False, seed: int = 0):
+    """The section-5.3 formation under ``profile`` (length, EKF tuning; see :data:`CHAPTER5_NOT_WIRED`)."""
+    if controller not in ("PD", "NMPC"):
+        raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
+    dt = NMPCSettings().dt if controller == "NMPC" else PD_DT
+    overrides = {"ekf": EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis)} if ekf else {}
+    return run_formation(FormationScenario.thesis(controller.lower(), estimator=ekf, t_final=profile.t_final,
+                                                  dt=dt, seed=seed, **overrides))
+
+
+def profile_runs(profile: Profile, tables=FULL_STATE_TABLES, seed: int = 0) -> dict[str, dict]:
+    """``{table key: {"PD": run, "NMPC": run}}`` for the tables asked for (chapter 4: ``Result``, chapter 5:
+    ``FormationResult``)."""
+    unknown = set(tables) - set(_USES_EKF)
     if unknown:
-        raise ValueError(f"tables must be among {sorted(ekf_of)}, got {sorted(unknown)}")
-    return {key: {c: run_chapter4(profile, c, ekf_of[key], seed=seed, nmpc_settings=nmpc_settings)
-                  for c in ("PD", "NMPC")} for key in tables}
+        raise ValueError(f"tables must be among {sorted(_USES_EKF)}, got {sorted(unknown)}")
+    run = {key: (run_chapter4 if key in CHAPTER4_TABLES else run_chapter5) for key in tables}
+    return {key: {c: run[key](profile, c, _USES_EKF[key], seed=seed) for c in ("PD", "NMPC")} for key in tables}
 
 
-def chapter4_table(profile: Profile, runs: dict[str, Result], error_definition: str | None = None,
-                   settling_definition: str | None = None) -> dict:
-    """Table 4.5/4.6-shaped metrics of ``runs`` (``{"PD": ..., "NMPC": ...}``) under the profile's definitions
-    (or the ones given)."""
+def profile_table(profile: Profile, key: str, runs: dict, error_definition: str | None = None,
+                  settling_definition: str | None = None) -> dict:
+    """Table ``key``-shaped metrics of ``runs`` (``{"PD": ..., "NMPC": ...}``) under the profile's definitions
+    (or the ones given); chapter-5 tables describe follower F1, as the thesis's."""
+    error_definition = error_definition or profile.error_definition
+    settling_definition = settling_definition or profile.settling_definition
+    if key in CHAPTER5_TABLES:
+        return {c: follower_tracking_table(r, 1, error_definition=error_definition,
+                                           settling_definition=settling_definition) for c, r in runs.items()}
     out = {}
     for controller, result in runs.items():
         preview = 0.0
@@ -224,15 +249,14 @@ def chapter4_table(profile: Profile, runs: dict[str, Result], error_definition: 
             preview = float(result.meta["horizon"]) * float(result.meta["dt"])
         out[controller] = tracking_table(
             result, yaw_switch_times=reference(profile).yaw.switch_times(profile.t_final), preview_s=preview,
-            error_definition=error_definition or profile.error_definition,
-            settling_definition=settling_definition or profile.settling_definition,
+            error_definition=error_definition, settling_definition=settling_definition,
             yaw_step_time=profile.yaw_first_step)
     return out
 
 
 # --- distance to the thesis's cells --------------------------------------------------------------------------
 
-def score_cells(ours: dict, table_keys=CHAPTER4_TABLES, metrics=SCORED_METRICS) -> dict:
+def score_cells(ours: dict, table_keys=FULL_STATE_TABLES, metrics=SCORED_METRICS) -> dict:
     """Distance of ``ours`` (``{table key: {controller: {axis: {metric: value}}}}``) to the thesis's cells.
 
     Returns ``n_cells``, ``n_within_factor_2`` (0.5 <= ours/thesis <= 2), ``median_abs_log10`` (median over
@@ -258,29 +282,61 @@ def score_cells(ours: dict, table_keys=CHAPTER4_TABLES, metrics=SCORED_METRICS) 
             "median_abs_log10": float(np.median(dists)) if dists else math.nan, "cells": cells}
 
 
-def score_profile(profile: Profile | str, tables=CHAPTER4_TABLES, runs: dict | None = None,
+def score_profile(profile: Profile | str, tables=FULL_STATE_TABLES, runs: dict | None = None,
                   error_definition: str | None = None, settling_definition: str | None = None,
                   metrics=SCORED_METRICS, seed: int = 0) -> dict:
-    """Run ``profile`` (or reuse ``runs`` from :func:`chapter4_runs`) and score its tables (:func:`score_cells`)."""
+    """Run ``profile`` (or reuse ``runs`` from :func:`profile_runs`) and score its tables (:func:`score_cells`).
+
+    Returns the score, the profile, its tables and the switches its chapter-5 runs could not apply.
+    """
     profile = get_profile(profile) if isinstance(profile, str) else profile
-    runs = runs if runs is not None else chapter4_runs(profile, tables, seed)
-    ours = {key: chapter4_table(profile, runs[key], error_definition, settling_definition) for key in tables}
+    runs = runs if runs is not None else profile_runs(profile, tables, seed)
+    ours = {key: profile_table(profile, key, runs[key], error_definition, settling_definition) for key in tables}
     score = score_cells(ours, tables, metrics)
     score["profile"] = describe(profile)
     score["tables"] = ours
+    score["not_applied_in_chapter_5"] = [f for f in CHAPTER5_NOT_WIRED if getattr(profile, f) != getattr(AS_WRITTEN, f)
+                                         and any(k in CHAPTER5_TABLES for k in tables)]
     return score
 
 
-def candidate_scores(profiles=("as_written", "as_run"), tables=CHAPTER4_TABLES, seed: int = 0) -> dict:
+#: Profile fields the runs of each table depend on (the others only change how runs are measured or tuned).
+RUN_FIELDS = {key: ("pd_derivative", "plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis")
+              for key in CHAPTER4_TABLES}
+RUN_FIELDS.update({key: ("t_final", "ekf_q_time_basis") for key in CHAPTER5_TABLES})
+
+
+class RunCache:
+    """The runs of profiles, made once per table and per value of the fields those runs depend on."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+        self._runs: dict[tuple, dict] = {}
+
+    def get(self, profile: Profile, tables) -> dict[str, dict]:
+        out = {}
+        for key in tables:
+            if key not in RUN_FIELDS:
+                raise ValueError(f"tables must be among {sorted(RUN_FIELDS)}, got {key!r}")
+            k = (key,) + tuple(getattr(profile, f) for f in RUN_FIELDS[key])
+            if k not in self._runs:
+                self._runs[k] = profile_runs(profile, (key,), self.seed)[key]
+            out[key] = self._runs[k]
+        return out
+
+
+def candidate_scores(profiles=("as_written", "as_run"), tables=FULL_STATE_TABLES, seed: int = 0,
+                     cache: RunCache | None = None) -> dict:
     """Each Error (%) candidate scored on the Error cells and each T_r candidate on the T_r cells, per profile.
 
     Returns ``{profile: {"error_pct": {definition: score}, "tr5_s": {definition: score}}}`` (scores without
     their cells).  The runs of a profile are made once and measured by every definition.
     """
+    cache = cache or RunCache(seed)
     out = {}
     for name in profiles:
         profile = get_profile(name) if isinstance(name, str) else name
-        runs = chapter4_runs(profile, tables, seed)
+        runs = cache.get(profile, tables)
         out[profile.name] = {
             "error_pct": {d: _summary(score_profile(profile, tables, runs, error_definition=d, metrics=("error_pct",)))
                           for d in ERROR_DEFINITIONS},
@@ -290,28 +346,79 @@ def candidate_scores(profiles=("as_written", "as_run"), tables=CHAPTER4_TABLES, 
     return out
 
 
-#: Profile fields that change the simulated runs (the others only change how the runs are measured or tuned).
-RUN_FIELDS = ("pd_derivative", "plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis")
-
-
-def ablation(profile: Profile | str = "as_run", tables=CHAPTER4_TABLES, seed: int = 0) -> dict:
-    """Score of ``profile`` and of ``profile`` with each switch of :data:`SWITCHES` turned off alone.
-
-    Runs are shared between profiles that differ only in fields outside :data:`RUN_FIELDS`.
-    """
+def ablation(profile: Profile | str = "as_run", tables=FULL_STATE_TABLES, seed: int = 0,
+             cache: RunCache | None = None) -> dict:
+    """Score of ``profile`` and of ``profile`` with each switch of :data:`SWITCHES` turned off alone."""
     profile = get_profile(profile) if isinstance(profile, str) else profile
-    cache: dict[tuple, dict] = {}
+    cache = cache or RunCache(seed)
 
     def score(p: Profile) -> dict:
-        key = tuple(getattr(p, f) for f in RUN_FIELDS)
-        if key not in cache:
-            cache[key] = chapter4_runs(p, tables, seed)
-        return _summary(score_profile(p, tables, cache[key]))
+        return _summary(score_profile(p, tables, cache.get(p, tables)))
 
     out = {"all switches": score(profile)}
     for switch in SWITCHES:
         out[f"without {switch.name}"] = score(without_switch(profile, switch.name))
     return out
+
+
+def length_sweep(profile: Profile | str = "as_run", lengths=(15.0, 20.0, 25.0, 30.0, 40.0, 60.0),
+                 tables=("table_4_5_full_state",), seed: int = 0, cache: RunCache | None = None) -> dict:
+    """Distance to the thesis's cells of ``profile`` run for each simulation length [s] (the others unchanged)."""
+    profile = get_profile(profile) if isinstance(profile, str) else profile
+    cache = cache or RunCache(seed)
+    out = {}
+    for t in lengths:
+        p = replace(profile, t_final=float(t))
+        out[f"{t:g}"] = _summary(score_profile(p, tables, cache.get(p, tables)))
+    return out
+
+
+#: Table groups of :func:`evidence`: the noise-free tables of each chapter, and the EKF-based ones.
+EVIDENCE_GROUPS = {"table_4_5": ("table_4_5_full_state",), "table_5_3": ("table_5_3_follower_full_state",),
+                   "tables_4_5_and_5_3": FULL_STATE_TABLES, "table_4_6": ("table_4_6_ekf",),
+                   "table_5_4": ("table_5_4_follower_ekf",)}
+
+
+def evidence(seed: int = 0, groups=tuple(EVIDENCE_GROUPS)) -> dict:
+    """Everything the report needs to judge the profiles: per table group the score and cells of each profile,
+    the metric candidates and the ablation; the length sweep; the inferred w2 and what the other readings of
+    (4.17) would need; the analytic follower z cell.  JSON-able (``quadlib.reproduction.results.write_json``)."""
+    from quadlib.formation.follower_pd import FollowerPDGains
+
+    cache = RunCache(seed)
+    out: dict = {"seed": seed, "profiles": {n: describe(p) for n, p in PROFILES.items()},
+                 "switches": [{"name": s.name, "fields": list(s.fields), "evidence": s.evidence} for s in SWITCHES],
+                 "chapter_5_not_wired": list(CHAPTER5_NOT_WIRED), "groups": {}}
+    for group in groups:
+        tables = EVIDENCE_GROUPS[group]
+        scores = {n: score_profile(p, tables, cache.get(p, tables)) for n, p in PROFILES.items()}
+        out["groups"][group] = {"tables": list(tables), "scores": scores,
+                                "candidates": candidate_scores(tuple(PROFILES), tables, cache=cache),
+                                "ablation": ablation(AS_RUN, tables, cache=cache)}
+    out["length_sweep_table_4_5"] = length_sweep(AS_RUN, cache=cache)
+    w2 = {"as_run (inferred)": inferred_w2(AS_RUN)}
+    for label, p in (("as_run with the corrective thrust term", replace(AS_RUN, ga_thrust_cost="corrective")),
+                     ("as_written with the literal thrust term", replace(AS_WRITTEN, ga_thrust_cost="literal")),
+                     ("as_written", AS_WRITTEN)):
+        try:
+            w2[label] = inferred_w2(p)
+        except ValueError as exc:
+            w2[label] = str(exc)
+    out["w2_from_min_JG_1_2821"] = w2
+    g = FollowerPDGains.thesis_table_5_1()
+    out["follower_z_lag_pct_analytic"] = {"ours": follower_lag_pct(g.kp_z, g.kd_z, t_final=AS_RUN.t_final),
+                                          "thesis": thesis_reported()["table_5_3_follower_full_state"]["PD"]["z"]["error_pct"]}
+    return out
+
+
+def write_evidence(results_dir=None, seed: int = 0) -> dict:
+    """Compute :func:`evidence` and write it to ``results/profile_evidence.json`` (returns it)."""
+    from quadlib.core.paths import RESULTS_DIR
+    from quadlib.reproduction.results import write_json
+
+    data = evidence(seed)
+    write_json(results_dir or RESULTS_DIR, "profile_evidence", data)
+    return data
 
 
 def _summary(score: dict) -> dict:
