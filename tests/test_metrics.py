@@ -240,3 +240,70 @@ def test_yaw_segment_ends_before_the_preview_of_the_next_step():
     assert aware["tr5_s"] == pytest.approx(0.3 * np.log(20), abs=0.06) and aware["error_pct"] < 0.05
     with pytest.raises(ValueError, match="preview_s"):
         tracking_table(run, axes=("psi",), yaw_switch_times=[10.0], preview_s=-1.0)
+
+
+# --- candidate definitions on analytic signals --------------------------------------------------------------
+
+from quadlib.reproduction.metrics import (  # noqa: E402
+    ERROR_DEFINITIONS,
+    SETTLING_DEFINITIONS,
+    error_end_relative,
+    error_norm_relative,
+    error_whole_run_mean_abs,
+    error_whole_run_rms,
+    settling_final_reference,
+    settling_relative_reference,
+)
+
+
+def test_error_candidates_on_a_ramp_with_a_constant_lag():
+    t = np.linspace(0.0, 20.0, 2001)
+    y_ref = 0.1 * t
+    e = np.full(t.size, 0.022)                                   # the lag k_D/k_P z'_ref of a D on -z'
+    assert error_end_relative(t, e, y_ref) == pytest.approx(100 * 0.022 / 2.0)
+    assert error_whole_run_rms(t, e, y_ref) == pytest.approx(100 * 0.022 / 2.0)
+    assert error_whole_run_mean_abs(t, -e, y_ref) == pytest.approx(100 * 0.022 / 2.0)
+    assert error_norm_relative(t, e, y_ref) == pytest.approx(100 * 0.022 / np.sqrt(np.mean(y_ref ** 2)))
+    assert ERROR_DEFINITIONS["last_window_rms"](t, e, y_ref, 10.0) == pytest.approx(100 * 0.022 / 2.0)
+    assert error_end_relative(t, e, np.zeros(t.size), scale=np.pi) == pytest.approx(100 * 0.022 / np.pi)
+    with pytest.raises(ValueError, match="undefined"):
+        error_end_relative(t, e, np.zeros(t.size))
+
+
+def test_error_candidates_tell_transient_from_steady_state():
+    t = np.linspace(0.0, 20.0, 20001)
+    e = np.exp(-t)                                               # decays to ~2e-9
+    y_ref = np.ones(t.size)
+    assert error_end_relative(t, e, y_ref) == pytest.approx(100 * np.exp(-20.0))
+    assert error_whole_run_mean_abs(t, e, y_ref) == pytest.approx(100 * (1 - np.exp(-20)) / 20, rel=1e-3)
+    assert error_whole_run_rms(t, e, y_ref) == pytest.approx(100 * np.sqrt((1 - np.exp(-40)) / 40), rel=1e-3)
+
+
+def test_relative_reference_settling_of_a_lag_on_a_ramp_is_lag_over_threshold_slope():
+    dt = 1e-3
+    t = np.arange(0.0, 20.0 + dt / 2, dt)
+    e = np.full(t.size, 0.022)
+    # |e| > 0.05 * 0.1 t until t = 0.022 / 0.005 = 4.4 s (French 'temps de reponse a 5 %')
+    assert settling_relative_reference(t, e, 0.1 * t) == pytest.approx(4.4, abs=2 * dt)
+    # against the final reference 0.05 * 2 m = 0.1 m the lag is always inside the band
+    assert settling_final_reference(t, e, 0.1 * t) == 0.0
+    # ours (5 % of the peak error) never settles on a constant error
+    assert SETTLING_DEFINITIONS["peak_fraction"](t, e, 0.1 * t) == math.inf
+
+
+def test_relative_reference_settling_of_a_delayed_step():
+    dt = 1e-3
+    t = np.arange(0.0, 10.0, dt)
+    y_ref = np.where(t >= 1.0, 0.5, 0.0)
+    y = np.where(t >= 1.0, 0.5 * (1 - np.exp(-(t - 1.0) / 0.2)), 0.0)
+    tr = settling_relative_reference(t, y_ref - y, y_ref)
+    assert tr == pytest.approx(1.0 + 0.2 * np.log(20), abs=2 * dt)          # counted from t = 0
+    assert settling_relative_reference(t, y_ref - y, y_ref, scale=0.5) == pytest.approx(tr)
+
+
+def test_unknown_definition_names_are_refused():
+    r = SimpleNamespace(t=np.linspace(0, 1, 11), x=np.zeros((11, N_STATES)), x_ref=np.ones((11, N_STATES)))
+    with pytest.raises(ValueError, match="error_definition must be one of"):
+        tracking_table(r, axes=("x",), error_definition="max_abs")
+    with pytest.raises(ValueError, match="settling_definition must be one of"):
+        tracking_table(r, axes=("x",), settling_definition="rise")
