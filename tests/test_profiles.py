@@ -156,16 +156,19 @@ def test_profiles_by_name_and_unknown_name():
         P.without_switch(P.AS_RUN, "nothing")
 
 
-def test_each_switch_is_on_in_as_run_and_without_switch_turns_only_it_off():
+def test_as_run_is_made_of_its_switches_and_without_switch_turns_only_one_off():
     for switch in P.SWITCHES:
-        assert any(getattr(P.AS_RUN, f) != getattr(P.AS_WRITTEN, f) for f in switch.fields), switch.name
+        assert all(getattr(P.AS_RUN, f) == v != getattr(P.AS_WRITTEN, f) for f, v in switch.values.items())
         reduced = P.without_switch(P.AS_RUN, switch.name)
         for f in P.Profile.__dataclass_fields__:
-            if f == "name":
-                continue
-            expected = getattr(P.AS_WRITTEN if f in switch.fields else P.AS_RUN, f)
-            assert getattr(reduced, f) == expected, (switch.name, f)
-        assert switch.evidence
+            if f != "name":
+                assert getattr(reduced, f) == getattr(P.AS_WRITTEN if f in switch.fields else P.AS_RUN, f)
+        assert switch.evidence and switch.verdict
+    for switch in P.DROPPED_SWITCHES:
+        assert all(getattr(P.AS_RUN, f) == getattr(P.AS_WRITTEN, f) for f in switch.fields)
+        assert all(getattr(P.with_switch(P.AS_RUN, switch.name), f) == v for f, v in switch.values.items())
+    changed = {f for f in P.Profile.__dataclass_fields__ if getattr(P.AS_RUN, f) != getattr(P.AS_WRITTEN, f)}
+    assert changed == {"name"} | {f for s in P.SWITCHES for f in s.fields}
 
 
 def test_score_cells_counts_factor_2_and_median_log_distance():

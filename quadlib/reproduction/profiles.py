@@ -96,47 +96,67 @@ class Profile:
 
 @dataclass(frozen=True)
 class Switch:
-    """One hypothesis of ``as_run``: the profile fields it sets and the thesis's evidence for it."""
+    """One hypothesis of ``as_run``: the profile fields it sets (``values``), the thesis's evidence for it,
+    and what the numbers said (measured by :func:`ablation`; ``results/profile_evidence.json``)."""
 
     name: str
-    fields: tuple
+    values: dict
     evidence: str
+    verdict: str = ""
+
+    @property
+    def fields(self) -> tuple:
+        return tuple(self.values)
 
 
-AS_WRITTEN = Profile("as_written")
-AS_RUN = Profile("as_run", pd_derivative="measurement", plant_integrator="euler", t_final=20.0,
-                 error_definition="end_relative", settling_definition="relative_reference", yaw_first_step=1.0,
-                 ga_thrust_cost="literal", ga_w2=None, ekf_q_time_basis="second")
-PROFILES = {p.name: p for p in (AS_WRITTEN, AS_RUN)}
-
+#: The hypotheses ``as_run`` adopts (each can be turned off alone: :func:`without_switch`).
 SWITCHES = (
-    Switch("pd_derivative_on_measurement", ("pd_derivative",),
+    Switch("pd_derivative_on_measurement", {"pd_derivative": "measurement"},
            "Table 4.5 prints z Error 1.0992 % (leader) and Table 5.3 1.8758 % (followers) on the ramp z_ref = 0.1 t; "
            "a D term on the error derivative leaves no lag on a ramp, a D term on -z' leaves "
            "e_z = k_D/k_P z'_ref: 2.5949/11.8091 x 0.1 = 0.02197 m, 1.099 % of z_ref(20 s) = 2 m "
-           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %)"),
-    Switch("euler_plant", ("plant_integrator",),
+           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %)",
+           "supported by Tables 4.5 and 4.6"),
+    Switch("euler_plant", {"plant_integrator": "euler"},
            "(4.49): 'X(k) = f(X(k-1), U(k-1)) is the real state coming from the system at each iteration', "
-           "f the explicit Euler model (4.47)"),
-    Switch("simulation_length_20s", ("t_final",),
+           "f the explicit Euler model (4.47)",
+           "kept on the text's evidence: it helps on Table 4.5 (noise-free), not on Table 4.6"),
+    Switch("simulation_length_20s", {"t_final": 20.0},
            "every T_r(5%) of Tables 4.5, 4.6, 5.3, 5.4 is below 12 s (largest 11.82 s), and the z cells above "
-           "match the lag relative to z_ref at t = 20 s (2 m); the figures' time axes are not in the text we have"),
-    Switch("error_end_relative", ("error_definition",),
+           "match the lag relative to z_ref at t = 20 s (2 m); the figures' time axes are not in the text we have",
+           "supported: the best length of the sweep on Table 4.5 (length_sweep)"),
+    Switch("error_end_relative", {"error_definition": "end_relative"},
            "section 4.6.1: 'the x axis exhibited a relative error that is close to 3%'; the z cells equal the "
-           "steady lag divided by z_ref at the end of the run"),
-    Switch("tr5_relative_reference", ("settling_definition",),
+           "steady lag divided by z_ref at the end of the run",
+           "supported by the full-state Tables 4.5 and 5.3, not by the EKF ones (one noisy sample)"),
+    Switch("tr5_relative_reference", {"settling_definition": "relative_reference"},
            "'T_r(5%)', the French 'temps de reponse a 5 %' applied to the relative error: with the lag above, "
-           "|e_z| > 0.05 z_ref(t) = 0.005 t holds until t = 0.02197 / 0.005 = 4.39 s (Table 4.5: 4.45 s)"),
-    Switch("yaw_step_at_1s", ("yaw_first_step",),
+           "|e_z| > 0.05 z_ref(t) = 0.005 t holds until t = 0.02197 / 0.005 = 4.39 s (Table 4.5: 4.45 s)",
+           "supported by chapter 4 (Tables 4.5, 4.6), contradicted by chapter 5 (Table 5.3: the followers' "
+           "references pass near 0, where a relative band vanishes)"),
+    Switch("yaw_step_at_1s", {"yaw_first_step": 1.0},
            "yaw T_r of 1.63 s (PD) and 1.65 s (NMPC) against an attitude loop settling in about 0.6 s: a first "
-           "step at t = 1 s, the default step time of a Simulink Step block, counted from t = 0"),
-    Switch("ga_literal_thrust_cost", ("ga_thrust_cost", "ga_w2"),
+           "step at t = 1 s, the default step time of a Simulink Step block, counted from t = 0",
+           "supported by Table 4.5 (the yaw T_r cells)"),
+    Switch("ga_literal_thrust_cost", {"ga_thrust_cost": "literal", "ga_w2": None},
            "(4.17) prints w2 u1^2 (not (u1 - m g)^2); w2 is not printed, so it is INFERRED from min J_G = 1.2821 "
-           "of the Table 4.3 gains (the one parameter fitted to a printed number)"),
-    Switch("ekf_q_per_second", ("ekf_q_time_basis",),
-           "(4.79) gives one Q_xi for the PD (our period 0.01 s) and the NMPC (T = 0.05 s, Table 4.4) filters; "
-           "read per sample it gives the two filters process noises 5x apart per second"),
+           "of the Table 4.3 gains (the one parameter fitted to a printed number)",
+           "supported: under as_run only the literal term reaches 1.2821 with a w2 in [0, 1] "
+           "(evidence()['w2_from_min_JG_1_2821'])"),
 )
+#: Hypotheses tested and NOT adopted by ``as_run`` (the numbers do not support them; :func:`ablation` turns
+#: each on alone).
+DROPPED_SWITCHES = (
+    Switch("ekf_q_per_second", {"ekf_q_time_basis": "second"},
+           "(4.79) gives one Q_xi for the PD (our period 0.01 s) and the NMPC (T = 0.05 s, Table 4.4) filters; "
+           "read per sample it gives the two filters process noises 5x apart per second",
+           "not supported: slightly closer on Table 4.6, farther on Table 5.4 (both depend on the injected "
+           "noise, which the thesis does not give)"),
+)
+
+AS_WRITTEN = Profile("as_written")
+AS_RUN = Profile("as_run", **{k: v for switch in SWITCHES for k, v in switch.values.items()})
+PROFILES = {p.name: p for p in (AS_WRITTEN, AS_RUN)}
 
 
 def get_profile(name: str) -> Profile:
@@ -146,13 +166,22 @@ def get_profile(name: str) -> Profile:
     return PROFILES[name]
 
 
+def _switch(name: str) -> Switch:
+    by_name = {s.name: s for s in SWITCHES + DROPPED_SWITCHES}
+    if name not in by_name:
+        raise ValueError(f"unknown switch {name!r}; expected one of {sorted(by_name)}")
+    return by_name[name]
+
+
 def without_switch(profile: Profile, switch: str) -> Profile:
-    """``profile`` with the fields of ``switch`` (a :data:`SWITCHES` name) set back to ``as_written``'s."""
-    by_name = {s.name: s for s in SWITCHES}
-    if switch not in by_name:
-        raise ValueError(f"unknown switch {switch!r}; expected one of {sorted(by_name)}")
-    values = {f: getattr(AS_WRITTEN, f) for f in by_name[switch].fields}
+    """``profile`` with the fields of ``switch`` (a switch name) set back to ``as_written``'s."""
+    values = {f: getattr(AS_WRITTEN, f) for f in _switch(switch).fields}
     return replace(profile, name=f"{profile.name} without {switch}", **values)
+
+
+def with_switch(profile: Profile, switch: str) -> Profile:
+    """``profile`` with ``switch`` (a switch name, e.g. a dropped one) turned on."""
+    return replace(profile, name=f"{profile.name} with {switch}", **_switch(switch).values)
 
 
 def describe(profile: Profile) -> dict:
@@ -348,7 +377,8 @@ def candidate_scores(profiles=("as_written", "as_run"), tables=FULL_STATE_TABLES
 
 def ablation(profile: Profile | str = "as_run", tables=FULL_STATE_TABLES, seed: int = 0,
              cache: RunCache | None = None) -> dict:
-    """Score of ``profile`` and of ``profile`` with each switch of :data:`SWITCHES` turned off alone."""
+    """Score of ``profile``, of ``profile`` with each switch of :data:`SWITCHES` turned off alone, and with
+    each of :data:`DROPPED_SWITCHES` turned on alone."""
     profile = get_profile(profile) if isinstance(profile, str) else profile
     cache = cache or RunCache(seed)
 
@@ -358,6 +388,8 @@ def ablation(profile: Profile | str = "as_run", tables=FULL_STATE_TABLES, seed: 
     out = {"all switches": score(profile)}
     for switch in SWITCHES:
         out[f"without {switch.name}"] = score(without_switch(profile, switch.name))
+    for switch in DROPPED_SWITCHES:
+        out[f"with {switch.name}"] = score(with_switch(profile, switch.name))
     return out
 
 
@@ -387,7 +419,8 @@ def evidence(seed: int = 0, groups=tuple(EVIDENCE_GROUPS)) -> dict:
 
     cache = RunCache(seed)
     out: dict = {"seed": seed, "profiles": {n: describe(p) for n, p in PROFILES.items()},
-                 "switches": [{"name": s.name, "fields": list(s.fields), "evidence": s.evidence} for s in SWITCHES],
+                 "switches": [{"name": s.name, "values": s.values, "evidence": s.evidence, "verdict": s.verdict,
+                               "adopted": s in SWITCHES} for s in SWITCHES + DROPPED_SWITCHES],
                  "chapter_5_not_wired": list(CHAPTER5_NOT_WIRED), "groups": {}}
     for group in groups:
         tables = EVIDENCE_GROUPS[group]
