@@ -126,6 +126,7 @@ def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: b
     tol = _T_EPS * max(1.0, abs(te))
     if window > te - t[0] + tol:
         raise ValueError(f"window={window} s is longer than the available span [{t[0]}, {te}] s")
+    mask = (t >= te - window - tol) & (t <= te + tol)
     e = y - y_ref
     if angular:
         e = wrap_to_pi(e)
@@ -133,12 +134,7 @@ def error_pct(t, y, y_ref, window: float, t_end: float | None = None, angular: b
     if scale == 0.0:
         raise ValueError("y_ref is identically zero: the relative error of error_pct is undefined "
                          "(pass an explicit scale)")
-    return float(100.0 * _window_rms(t, e, window, te, tol) / scale)
-
-
-def _window_rms(t: np.ndarray, e: np.ndarray, window: float, te: float, tol: float) -> float:
-    mask = (t >= te - window - tol) & (t <= te + tol)
-    return float(np.sqrt(np.mean(e[mask] ** 2)))
+    return float(100.0 * np.sqrt(np.mean(e[mask] ** 2)) / scale)
 
 
 def settling_time(t, e, threshold: float = SETTLING_THRESHOLD, t_end: float | None = None) -> float:
