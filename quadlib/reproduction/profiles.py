@@ -116,7 +116,7 @@ SWITCHES = (
            "a D term on the error derivative leaves no lag on a ramp, a D term on -z' leaves "
            "e_z = k_D/k_P z'_ref: 2.5949/11.8091 x 0.1 = 0.02197 m, 1.099 % of z_ref(20 s) = 2 m "
            "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %)",
-           "supported by Tables 4.5 and 4.6"),
+           "supported by Table 4.5 (and the followers' z cell, analytically); not by the noise-dependent Table 4.6"),
     Switch("euler_plant", {"plant_integrator": "euler"},
            "(4.49): 'X(k) = f(X(k-1), U(k-1)) is the real state coming from the system at each iteration', "
            "f the explicit Euler model (4.47)",
