@@ -14,7 +14,9 @@ compared at an equal budget (``python -m quadlib bench ga``, :mod:`quadlib.repro
   boundary transformation; its normal draws come from the run's ``numpy.random.Generator``.
 
 Each run stops at ``max_evaluations``; the best cost after every evaluation is recorded
-(:attr:`SearchResult.best_by_evaluation`) for the convergence plot.
+(:attr:`SearchResult.best_by_evaluation`) for the convergence plot.  ``'cmaes'`` is the default: at the thesis's
+budget (15 x 15 = 225 evaluations, 5 seeds) it has the lowest mean J_G and beats the Table 4.3 gains on every
+seed, where the first GA does not (``results/ga_comparison.json``, ``python -m quadlib bench ga``).
 """
 from __future__ import annotations
 
