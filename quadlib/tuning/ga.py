@@ -15,7 +15,7 @@ Riemann sums over the control samples.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -138,11 +138,11 @@ def ise_isc_terms(errors, u, dt: float, w1: float, w2: float, thrust_offset: flo
     Returns (B, 6); non-finite terms -> DIVERGED_COST.
     """
     e_x, e_y, e_z, e_phi, e_theta, e_yaw = errors
-    corrective_thrust = u[..., 0] - thrust_offset
+    thrust = u[..., 0] - thrust_offset
     terms = np.stack([
         w1 * np.sum(e_x ** 2, axis=0) * dt,                                             # (4.15) / (5.43)
         w1 * np.sum(e_y ** 2, axis=0) * dt,                                             # (4.16) / (5.44)
-        np.sum(w1 * e_z ** 2 + w2 * corrective_thrust ** 2, axis=0) * dt,              # (4.17) / (5.45)
+        np.sum(w1 * e_z ** 2 + w2 * thrust ** 2, axis=0) * dt,              # (4.17) / (5.45)
         np.sum(w1 * e_phi ** 2 + w2 * u[..., 1] ** 2, axis=0) * dt,                     # (4.18) / (5.46)
         np.sum(w1 * e_theta ** 2 + w2 * u[..., 2] ** 2, axis=0) * dt,                   # (4.19) / (5.47)
         np.sum(w1 * e_yaw ** 2 + w2 * u[..., 3] ** 2, axis=0) * dt,                     # (4.20) / (5.48)
@@ -164,8 +164,6 @@ def infer_w2(gains, reference, x0, config: GAConfig, target_cost: float, params:
     w2 = (target - ISE) / (ISC - ISE).  Used with the Table 4.3 gains and min J_G = 1.2821 (the ONE parameter
     the ``as_run`` profile fits to a printed number).  Raises ``ValueError`` if no w2 in [0, 1] gives the target.
     """
-    from dataclasses import replace
-
     g = finite_array("gains", gains.as_array() if isinstance(gains, PDGains) else gains, (len(FREE_GAIN_NAMES),))
     target = positive("target_cost", target_cost)
     ise = float(total_cost(g, reference, x0, replace(config, w1=1.0, w2=0.0), params, limits)[0])
