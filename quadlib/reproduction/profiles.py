@@ -2,8 +2,10 @@
 (an evidence-based reconstruction of how the thesis's printed numbers were produced).
 
 A :class:`Profile` is ONE frozen settings object holding every switch.  Each ``as_run`` switch is a hypothesis
-with its evidence from the thesis (:data:`SWITCHES`); :func:`score_profile` measures how close a profile's
-chapter-4 tables come to the thesis's cells, and :func:`ablation` turns each switch off alone.  The runs use the
+with its evidence from the thesis (:data:`SWITCHES`; tested and not adopted: :data:`DROPPED_SWITCHES`);
+:func:`score_profile` measures how close a profile's tables come to the thesis's cells, :func:`candidate_scores`
+scores each candidate metric definition, :func:`ablation` turns each switch off alone, and :func:`evidence`
+gathers it all (``results/profile_evidence.json``).  The runs use the
 Table 4.3 gains under both profiles, so that the profile, not the tuning, is what differs.
 
 The chapter-5 formation takes the profile's length, EKF tuning and metric definitions, but not yet its PD
@@ -23,9 +25,9 @@ from quadlib.control.pd import PD_DERIVATIVES, PD_DT, CascadePD, PDGains
 from quadlib.core.validate import finite_scalar, positive
 from quadlib.estimation.ekf import EKF, Q_TIME_BASES, EKFSettings
 from quadlib.estimation.noise import NoiseModel
-from quadlib.reproduction.metrics import ERROR_DEFINITIONS, SETTLING_DEFINITIONS, tracking_table
+from quadlib.reproduction.metrics import (ERROR_DEFINITIONS, SETTLING_DEFINITIONS, follower_tracking_table,
+                                          tracking_table)
 from quadlib.reproduction.results import thesis_reported
-from quadlib.reproduction.metrics import follower_tracking_table
 from quadlib.simulation.closed_loop import Result, run_closed_loop
 from quadlib.simulation.formation import FormationScenario, run_formation
 from quadlib.simulation.scenarios import chapter4_x0
@@ -36,9 +38,9 @@ from quadlib.vehicle.reference import Helix, YawSquareWave, chapter4_reference
 
 #: min J_G printed with Table 4.3 (section 4.5.1): the one number the as_run profile fits (w2).
 THESIS_MIN_JG = 1.2821
-#: The chapter-4 tables (Error %, T_r of the full-state and EKF-based runs) and whether their runs use the EKF.
+#: The chapter-4 tables (Error %, T_r of the full-state and EKF-based runs).
 CHAPTER4_TABLES = ("table_4_5_full_state", "table_4_6_ekf")
-#: The chapter-5 tables (follower F1) and whether their runs use the EKF.
+#: The chapter-5 tables (follower F1).
 CHAPTER5_TABLES = ("table_5_3_follower_full_state", "table_5_4_follower_ekf")
 _USES_EKF = {"table_4_5_full_state": False, "table_4_6_ekf": True,
              "table_5_3_follower_full_state": False, "table_5_4_follower_ekf": True}
