@@ -52,7 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("-p", "--parameter", nargs=2, action="append", metavar=("NAME", "VALUE"),
                      help="a notebook parameter (as papermill's -p); a name the notebooks do not declare is an "
                           "error")
-    bench = sub.add_parser("bench", help="NMPC backend and GA benchmark (writes results/bench.json)")
+    bench = sub.add_parser("bench", help="NMPC backend and GA benchmark (writes results/bench.json); "
+                                         "'bench ga': the PD tuners compared (results/ga_comparison.json)")
+    bench.add_argument("what", nargs="?", choices=("all", "ga"), default="all", help="which benchmark")
     bench.add_argument("--quick", action="store_true", help="short benchmark for CI")
     bench.add_argument("--output", type=Path, default=None, help="JSON file (default results/bench.json)")
     bench.add_argument("--only", choices=("study",), default=None,
@@ -79,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
 
             return study_main(quick=args.quick, output=args.output)
         from quadlib.reproduction.bench import main as bench_main
+        from quadlib.reproduction.bench import main_ga
 
+        if args.what == "ga":
+            return main_ga(quick=args.quick, output=args.output)
         return bench_main(quick=args.quick, output=args.output)
     if args.command == "study":
         return _study(args)

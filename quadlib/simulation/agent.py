@@ -231,9 +231,10 @@ class Agent:
 class Fleet:
     """Identical agents (same ``params``, same control period ``dt``) stepped together (module docstring)."""
 
-    def __init__(self, agents: Sequence[Agent], params: QuadParams, dt: float, substeps: int) -> None:
+    def __init__(self, agents: Sequence[Agent], params: QuadParams, dt: float, substeps: int,
+                 integrator: str = "rk4") -> None:
         self.agents = tuple(agents)
-        self.params, self.dt, self.substeps = params, dt, substeps
+        self.params, self.dt, self.substeps, self.integrator = params, dt, substeps, integrator
 
     def step(self, k: int, t: float) -> None:
         """Control period ``k`` at time ``t`` [s]: every agent senses and acts in order, the plants move, each
@@ -241,10 +242,10 @@ class Fleet:
         agents = self.agents
         u = [a.act(k, t) for a in agents]
         if len(agents) == 1:
-            x_next = (plant_step(agents[0].state, u[0], self.dt, self.params, self.substeps),)
+            x_next = (plant_step(agents[0].state, u[0], self.dt, self.params, self.substeps, self.integrator),)
         else:
             x_next = plant_step(np.stack([a.state for a in agents]), np.stack(u), self.dt, self.params,
-                                self.substeps)
+                                self.substeps, self.integrator)
         for a, x in zip(agents, x_next):
             a.settle(k, x)
 

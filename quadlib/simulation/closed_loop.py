@@ -79,7 +79,8 @@ class Result(SavedArrays):
 def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: float,
                     params: QuadParams = QuadParams(), substeps: int | None = None, estimator=None, noise=None,
                     rng: np.random.Generator | None = None, record_signals: bool = False,
-                    meta: dict | None = None, faults=None, limits: InputLimits = InputLimits()) -> Result:
+                    meta: dict | None = None, faults=None, limits: InputLimits = InputLimits(),
+                    integrator: str = "rk4") -> Result:
     """Simulate ``controller`` on the plant from ``x0`` for ``t_final`` seconds with control period ``dt``.
 
     Parameters
@@ -96,13 +97,15 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
         measurement faults need ``estimator`` and ``noise``.  The flags go to ``Result.fault_flags``, the
         counts to ``Result.counters`` (all ``fault_*`` counters, zeros included, whenever ``faults`` is non-empty)
     limits : the actuators' range; fault values outside it (a stuck thrust of 1e6 N) are rejected
+    integrator : plant integrator, ``'rk4'`` or ``'euler'`` (the thesis's (4.49)), see
+        :func:`quadlib.vehicle.model.plant_step`
 
     A run whose recorded arrays would not fit in memory (:data:`quadlib.simulation.agent.MEMORY_FRACTION`) raises
     ``ValueError`` before anything is allocated.
     """
     t_final = positive("t_final", t_final)
     dt = positive("dt", dt)
-    substeps = plant_substeps(dt) if substeps is None else positive_int("substeps", substeps)
+    substeps = plant_substeps(dt, integrator) if substeps is None else positive_int("substeps", substeps)
     x = finite_array("x0", x0)
     if x.shape[-1:] != (N_STATES,) or x.ndim > 2:
         raise ValueError(f"x0 must have shape (12,) or (B, 12), got {x.shape}")
@@ -125,13 +128,15 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
 
     t = dt * np.arange(n_steps + 1)
     wall0 = time.perf_counter()
-    Fleet((agent,), params, dt, substeps).run(t)
+    Fleet((agent,), params, dt, substeps, integrator).run(t)
 
     trace = agent.trace
     info = {k: np.asarray(v) for k, v in trace.info.items()}
     if trace.u_command is not None:
         info["u_command"] = trace.u_command
     run_meta = {"dt": dt, "t_final": t_final, "substeps": substeps, "n_steps": n_steps}
+    if integrator != "rk4":
+        run_meta["integrator"] = integrator
     if len(schedule):
         run_meta["faults"] = schedule.describe()
     run_meta.update(meta or {})

@@ -1,0 +1,465 @@
+"""Two ways of running the thesis: ``as_written`` (the equations as printed, our first choices) and ``as_run``
+(an evidence-based reconstruction of how the thesis's printed numbers were produced).
+
+A :class:`Profile` is ONE frozen settings object holding every switch.  Each ``as_run`` switch is a hypothesis
+with its evidence from the thesis (:data:`SWITCHES`; tested and not adopted: :data:`DROPPED_SWITCHES`);
+:func:`score_profile` measures how close a profile's tables come to the thesis's cells, :func:`candidate_scores`
+scores each candidate metric definition, :func:`ablation` turns each switch off alone, and :func:`evidence`
+gathers it all (``results/profile_evidence.json``).  The runs use the
+Table 4.3 gains under both profiles, so that the profile, not the tuning, is what differs.
+
+The chapter-5 formation takes the profile's length, EKF tuning and metric definitions, but not yet its PD
+derivative and plant integrator (:data:`CHAPTER5_NOT_WIRED`: ``quadlib.simulation.formation`` and the
+followers' PD have no such option yet); :func:`follower_lag_pct` gives the analytic check of the followers' z
+cell meanwhile.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from quadlib.control.nmpc import NMPC, NMPCController, NMPCSettings
+from quadlib.control.pd import PD_DERIVATIVES, PD_DT, CascadePD, PDGains
+from quadlib.core.validate import finite_scalar, positive
+from quadlib.estimation.ekf import EKF, Q_TIME_BASES, EKFSettings
+from quadlib.estimation.noise import NoiseModel
+from quadlib.reproduction.metrics import (ERROR_DEFINITIONS, SETTLING_DEFINITIONS, follower_tracking_table,
+                                          tracking_table)
+from quadlib.reproduction.results import thesis_reported
+from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.simulation.formation import FormationScenario, run_formation
+from quadlib.simulation.scenarios import chapter4_x0
+from quadlib.tuning.ga import THRUST_COSTS, GAConfig, infer_w2
+from quadlib.vehicle.model import PLANT_INTEGRATORS
+from quadlib.vehicle.params import InputLimits, QuadParams
+from quadlib.vehicle.reference import Helix, YawSquareWave, chapter4_reference
+
+#: min J_G printed with Table 4.3 (section 4.5.1): the one number the as_run profile fits (w2).
+THESIS_MIN_JG = 1.2821
+#: The chapter-4 tables (Error %, T_r of the full-state and EKF-based runs).
+CHAPTER4_TABLES = ("table_4_5_full_state", "table_4_6_ekf")
+#: The chapter-5 tables (follower F1).
+CHAPTER5_TABLES = ("table_5_3_follower_full_state", "table_5_4_follower_ekf")
+_USES_EKF = {"table_4_5_full_state": False, "table_4_6_ekf": True,
+             "table_5_3_follower_full_state": False, "table_5_4_follower_ekf": True}
+#: The full-state tables (the 44 cells that do not depend on the unknown injected noise): scored by default.
+FULL_STATE_TABLES = ("table_4_5_full_state", "table_5_3_follower_full_state")
+#: Profile fields the chapter-5 formation does not take yet (its runs keep the as_written values).
+CHAPTER5_NOT_WIRED = ("pd_derivative", "plant_integrator")
+#: The scored metric columns (Overshoot is left out: the thesis prints it for psi only).
+SCORED_METRICS = ("error_pct", "tr5_s")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Every switch that decides how the thesis's simulations are run and measured.
+
+    Attributes
+    ----------
+    name : profile name
+    pd_derivative : D terms of the cascade PD on the error derivative (``'error'``) or on minus the measured
+        rates (``'measurement'``), :mod:`quadlib.control.pd`
+    plant_integrator : ``'rk4'`` sub-steps or one ``'euler'`` step (4.49) per control period
+    t_final : simulation length [s]
+    error_definition : name in :data:`quadlib.reproduction.metrics.ERROR_DEFINITIONS`
+    settling_definition : name in :data:`quadlib.reproduction.metrics.SETTLING_DEFINITIONS`
+    yaw_first_step : time of the first yaw step of the square signal [s]
+    ga_thrust_cost : thrust ISC term of (4.17), ``'corrective'`` (u1 - m g) or ``'literal'`` (u1)
+    ga_w2 : ISC weight w2 (w1 = 1 - w2); ``None``: inferred from J_G = 1.2821 of the Table 4.3 gains
+    ekf_q_time_basis : Q_xi of (4.79) per ``'sample'`` or per ``'second'`` (Q_d = Q T)
+    """
+
+    name: str
+    pd_derivative: str = "error"
+    plant_integrator: str = "rk4"
+    t_final: float = 60.0
+    error_definition: str = "last_window_rms"
+    settling_definition: str = "peak_fraction"
+    yaw_first_step: float = 0.0
+    ga_thrust_cost: str = "corrective"
+    ga_w2: float | None = 0.1
+    ekf_q_time_basis: str = "sample"
+
+    def __post_init__(self) -> None:
+        for field_name, allowed in (("pd_derivative", PD_DERIVATIVES), ("plant_integrator", PLANT_INTEGRATORS),
+                                    ("error_definition", tuple(ERROR_DEFINITIONS)),
+                                    ("settling_definition", tuple(SETTLING_DEFINITIONS)),
+                                    ("ga_thrust_cost", THRUST_COSTS), ("ekf_q_time_basis", Q_TIME_BASES)):
+            if getattr(self, field_name) not in allowed:
+                raise ValueError(f"Profile.{field_name} must be one of {allowed}, got {getattr(self, field_name)!r}")
+        positive("Profile.t_final", self.t_final)
+        if finite_scalar("Profile.yaw_first_step", self.yaw_first_step) < 0:
+            raise ValueError(f"Profile.yaw_first_step must be >= 0 [s], got {self.yaw_first_step}")
+        if self.ga_w2 is not None and not 0.0 <= finite_scalar("Profile.ga_w2", self.ga_w2) <= 1.0:
+            raise ValueError(f"Profile.ga_w2 must lie in [0, 1] or be None (inferred), got {self.ga_w2}")
+
+
+@dataclass(frozen=True)
+class Switch:
+    """One hypothesis of ``as_run``: the profile fields it sets (``values``), the thesis's evidence for it,
+    and what the numbers said (measured by :func:`ablation`; ``results/profile_evidence.json``)."""
+
+    name: str
+    values: dict
+    evidence: str
+    verdict: str = ""
+
+    @property
+    def fields(self) -> tuple:
+        return tuple(self.values)
+
+
+#: The hypotheses ``as_run`` adopts (each can be turned off alone: :func:`without_switch`).
+SWITCHES = (
+    Switch("pd_derivative_on_measurement", {"pd_derivative": "measurement"},
+           "Table 4.5 prints z Error 1.0992 % (leader) and Table 5.3 1.8758 % (followers) on the ramp z_ref = 0.1 t; "
+           "a D term on the error derivative leaves no lag on a ramp, a D term on -z' leaves "
+           "e_z = k_D/k_P z'_ref: 2.5949/11.8091 x 0.1 = 0.02197 m, 1.099 % of z_ref(20 s) = 2 m "
+           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %)",
+           "supported by Table 4.5 (and the followers' z cell, analytically); not by the noise-dependent Table 4.6"),
+    Switch("euler_plant", {"plant_integrator": "euler"},
+           "(4.49): 'X(k) = f(X(k-1), U(k-1)) is the real state coming from the system at each iteration', "
+           "f the explicit Euler model (4.47)",
+           "kept on the text's evidence: it helps on Table 4.5 (noise-free), not on Table 4.6"),
+    Switch("simulation_length_20s", {"t_final": 20.0},
+           "every T_r(5%) of Tables 4.5, 4.6, 5.3, 5.4 is below 12 s (largest 11.82 s), and the z cells above "
+           "match the lag relative to z_ref at t = 20 s (2 m); the figures' time axes are not in the text we have",
+           "supported: the best length of the sweep on Table 4.5 (length_sweep)"),
+    Switch("error_end_relative", {"error_definition": "end_relative"},
+           "section 4.6.1: 'the x axis exhibited a relative error that is close to 3%'; the z cells equal the "
+           "steady lag divided by z_ref at the end of the run",
+           "supported by the full-state Tables 4.5 and 5.3, not by the EKF ones (one noisy sample)"),
+    Switch("tr5_relative_reference", {"settling_definition": "relative_reference"},
+           "'T_r(5%)', the French 'temps de reponse a 5 %' applied to the relative error: with the lag above, "
+           "|e_z| > 0.05 z_ref(t) = 0.005 t holds until t = 0.02197 / 0.005 = 4.39 s (Table 4.5: 4.45 s)",
+           "supported by chapter 4 (Tables 4.5, 4.6), contradicted by chapter 5 (Table 5.3: the followers' "
+           "references pass near 0, where a relative band vanishes)"),
+    Switch("yaw_step_at_1s", {"yaw_first_step": 1.0},
+           "yaw T_r of 1.63 s (PD) and 1.65 s (NMPC) against an attitude loop settling in about 0.6 s: a first "
+           "step at t = 1 s, the default step time of a Simulink Step block, counted from t = 0",
+           "supported by Table 4.5 (the yaw T_r cells)"),
+    Switch("ga_literal_thrust_cost", {"ga_thrust_cost": "literal", "ga_w2": None},
+           "(4.17) prints w2 u1^2 (not (u1 - m g)^2); w2 is not printed, so it is INFERRED from min J_G = 1.2821 "
+           "of the Table 4.3 gains (the one parameter fitted to a printed number)",
+           "supported: under as_run only the literal term reaches 1.2821 with a w2 in [0, 1] "
+           "(evidence()['w2_from_min_JG_1_2821'])"),
+)
+#: Hypotheses tested and NOT adopted by ``as_run`` (the numbers do not support them; :func:`ablation` turns
+#: each on alone).
+DROPPED_SWITCHES = (
+    Switch("ekf_q_per_second", {"ekf_q_time_basis": "second"},
+           "(4.79) gives one Q_xi for the PD (our period 0.01 s) and the NMPC (T = 0.05 s, Table 4.4) filters; "
+           "read per sample it gives the two filters process noises 5x apart per second",
+           "not supported: slightly closer on Table 4.6, farther on Table 5.4 (both depend on the injected "
+           "noise, which the thesis does not give)"),
+)
+
+AS_WRITTEN = Profile("as_written")
+AS_RUN = Profile("as_run", **{k: v for switch in SWITCHES for k, v in switch.values.items()})
+PROFILES = {p.name: p for p in (AS_WRITTEN, AS_RUN)}
+
+
+def get_profile(name: str) -> Profile:
+    """The profile called ``name`` (``'as_written'`` or ``'as_run'``)."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
+    return PROFILES[name]
+
+
+def _switch(name: str) -> Switch:
+    by_name = {s.name: s for s in SWITCHES + DROPPED_SWITCHES}
+    if name not in by_name:
+        raise ValueError(f"unknown switch {name!r}; expected one of {sorted(by_name)}")
+    return by_name[name]
+
+
+def without_switch(profile: Profile, switch: str) -> Profile:
+    """``profile`` with the fields of ``switch`` (a switch name) set back to ``as_written``'s."""
+    values = {f: getattr(AS_WRITTEN, f) for f in _switch(switch).fields}
+    return replace(profile, name=f"{profile.name} without {switch}", **values)
+
+
+def with_switch(profile: Profile, switch: str) -> Profile:
+    """``profile`` with ``switch`` (a switch name, e.g. a dropped one) turned on."""
+    return replace(profile, name=f"{profile.name} with {switch}", **_switch(switch).values)
+
+
+def describe(profile: Profile) -> dict:
+    """The profile as a JSON-able dict."""
+    return {f.name: getattr(profile, f.name) for f in fields(profile)}
+
+
+# --- the runs of a profile ---------------------------------------------------------------------------------
+
+def reference(profile: Profile, params: QuadParams = QuadParams()) -> Helix:
+    """The section-4.5 helix with the profile's yaw square signal."""
+    return chapter4_reference(yaw=YawSquareWave(first_step=profile.yaw_first_step), params=params)
+
+
+def ga_config(profile: Profile, params: QuadParams = QuadParams(), limits: InputLimits = InputLimits(),
+              **overrides) -> GAConfig:
+    """GA settings of the profile (cost, closed loop and horizon); ``ga_w2=None`` is inferred (:func:`inferred_w2`)."""
+    w2 = inferred_w2(profile, params, limits) if profile.ga_w2 is None else profile.ga_w2
+    base = dict(t_final=profile.t_final, w1=1.0 - w2, w2=w2, thrust_cost=profile.ga_thrust_cost,
+                pd_derivative=profile.pd_derivative, plant_integrator=profile.plant_integrator, dt=PD_DT)
+    base.update(overrides)
+    return GAConfig(**base)
+
+
+def inferred_w2(profile: Profile, params: QuadParams = QuadParams(), limits: InputLimits = InputLimits()) -> float:
+    """w2 at which the Table 4.3 gains score min J_G = 1.2821 under the profile's cost and closed loop."""
+    config = GAConfig(t_final=profile.t_final, thrust_cost=profile.ga_thrust_cost, dt=PD_DT,
+                      pd_derivative=profile.pd_derivative, plant_integrator=profile.plant_integrator)
+    return infer_w2(PDGains.thesis_table_4_3(), reference(profile, params), chapter4_x0(), config, THESIS_MIN_JG,
+                    params, limits)
+
+
+def run_chapter4(profile: Profile, controller: str, ekf: bool = False, gains: PDGains | None = None,
+                 nmpc_settings: NMPCSettings | None = None, seed: int = 0, params: QuadParams = QuadParams(),
+                 limits: InputLimits = InputLimits(), noise: NoiseModel | None = None) -> Result:
+    """One section-4.5 run under ``profile``: ``controller`` ``'PD'`` (gains default: Table 4.3) or ``'NMPC'``
+    (settings default: Table 4.4, backend ``rti``), full-state or EKF-based (seeded noise)."""
+    ref = reference(profile, params)
+    if controller == "PD":
+        gains = gains or PDGains.thesis_table_4_3()
+        dt = PD_DT
+        ctrl = CascadePD(gains, ref, dt, params, limits, derivative=profile.pd_derivative)
+    elif controller == "NMPC":
+        settings = nmpc_settings or NMPCSettings()
+        dt = settings.dt
+        ctrl = NMPCController(NMPC(settings, params, limits), ref)
+    else:
+        raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
+    meta = {"controller": controller, "ekf": ekf, "seed": seed, "profile": describe(profile)}
+    if controller == "NMPC":
+        meta["horizon"] = settings.horizon
+    estimator = rng = None
+    if ekf:
+        estimator = EKF(EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis), params, x0=chapter4_x0())
+        noise, rng = noise or NoiseModel(), np.random.default_rng(seed)
+    return run_closed_loop(ctrl, ref, chapter4_x0(), profile.t_final, dt, params, estimator=estimator,
+                           noise=noise if ekf else None, rng=rng, integrator=profile.plant_integrator,
+                           meta=meta)
+
+
+def run_chapter5(profile: Profile, controller: str, ekf: bool = False, seed: int = 0):
+    """The section-5.3 formation under ``profile`` (length, EKF tuning; see :data:`CHAPTER5_NOT_WIRED`)."""
+    if controller not in ("PD", "NMPC"):
+        raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
+    dt = NMPCSettings().dt if controller == "NMPC" else PD_DT
+    overrides = {"ekf": EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis)} if ekf else {}
+    return run_formation(FormationScenario.thesis(controller.lower(), estimator=ekf, t_final=profile.t_final,
+                                                  dt=dt, seed=seed, **overrides))
+
+
+def profile_runs(profile: Profile, tables=FULL_STATE_TABLES, seed: int = 0) -> dict[str, dict]:
+    """``{table key: {"PD": run, "NMPC": run}}`` for the tables asked for (chapter 4: ``Result``, chapter 5:
+    ``FormationResult``)."""
+    unknown = set(tables) - set(_USES_EKF)
+    if unknown:
+        raise ValueError(f"tables must be among {sorted(_USES_EKF)}, got {sorted(unknown)}")
+    run = {key: (run_chapter4 if key in CHAPTER4_TABLES else run_chapter5) for key in tables}
+    return {key: {c: run[key](profile, c, _USES_EKF[key], seed=seed) for c in ("PD", "NMPC")} for key in tables}
+
+
+def profile_table(profile: Profile, key: str, runs: dict, error_definition: str | None = None,
+                  settling_definition: str | None = None) -> dict:
+    """Table ``key``-shaped metrics of ``runs`` (``{"PD": ..., "NMPC": ...}``) under the profile's definitions
+    (or the ones given); chapter-5 tables describe follower F1, as the thesis's."""
+    error_definition = error_definition or profile.error_definition
+    settling_definition = settling_definition or profile.settling_definition
+    if key in CHAPTER5_TABLES:
+        return {c: follower_tracking_table(r, 1, error_definition=error_definition,
+                                           settling_definition=settling_definition) for c, r in runs.items()}
+    out = {}
+    for controller, result in runs.items():
+        preview = 0.0
+        if controller == "NMPC":
+            preview = float(result.meta["horizon"]) * float(result.meta["dt"])
+        out[controller] = tracking_table(
+            result, yaw_switch_times=reference(profile).yaw.switch_times(profile.t_final), preview_s=preview,
+            error_definition=error_definition, settling_definition=settling_definition,
+            yaw_step_time=profile.yaw_first_step)
+    return out
+
+
+# --- distance to the thesis's cells --------------------------------------------------------------------------
+
+def score_cells(ours: dict, table_keys=FULL_STATE_TABLES, metrics=SCORED_METRICS) -> dict:
+    """Distance of ``ours`` (``{table key: {controller: {axis: {metric: value}}}}``) to the thesis's cells.
+
+    Returns ``n_cells``, ``n_within_factor_2`` (0.5 <= ours/thesis <= 2), ``median_abs_log10`` (median over
+    the cells of |log10(ours / thesis)|; a zero or infinite value of ours counts as infinitely far) and the
+    ``cells`` themselves.  Cells where the thesis prints 0 cannot be scored on a ratio and are left out.
+    """
+    thesis = thesis_reported()
+    cells = []
+    for key in table_keys:
+        for controller, axes in ours[key].items():
+            for axis, values in axes.items():
+                for metric in metrics:
+                    ref = thesis[key][controller][axis].get(metric)
+                    if ref is None or ref == 0:
+                        continue
+                    mine = values[metric]
+                    ok = mine is not None and math.isfinite(mine) and mine > 0
+                    dist = abs(math.log10(mine / ref)) if ok else math.inf
+                    cells.append({"table": key, "controller": controller, "axis": axis, "metric": metric,
+                                  "thesis": ref, "ours": mine, "abs_log10": dist})
+    dists = [c["abs_log10"] for c in cells]
+    return {"n_cells": len(cells), "n_within_factor_2": sum(d <= math.log10(2) for d in dists),
+            "median_abs_log10": float(np.median(dists)) if dists else math.nan, "cells": cells}
+
+
+def score_profile(profile: Profile | str, tables=FULL_STATE_TABLES, runs: dict | None = None,
+                  error_definition: str | None = None, settling_definition: str | None = None,
+                  metrics=SCORED_METRICS, seed: int = 0) -> dict:
+    """Run ``profile`` (or reuse ``runs`` from :func:`profile_runs`) and score its tables (:func:`score_cells`).
+
+    Returns the score, the profile, its tables and the switches its chapter-5 runs could not apply.
+    """
+    profile = get_profile(profile) if isinstance(profile, str) else profile
+    runs = runs if runs is not None else profile_runs(profile, tables, seed)
+    ours = {key: profile_table(profile, key, runs[key], error_definition, settling_definition) for key in tables}
+    score = score_cells(ours, tables, metrics)
+    score["profile"] = describe(profile)
+    score["tables"] = ours
+    score["not_applied_in_chapter_5"] = [f for f in CHAPTER5_NOT_WIRED if getattr(profile, f) != getattr(AS_WRITTEN, f)
+                                         and any(k in CHAPTER5_TABLES for k in tables)]
+    return score
+
+
+#: Profile fields the runs of each table depend on (the others only change how runs are measured or tuned).
+RUN_FIELDS = {key: ("pd_derivative", "plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis")
+              for key in CHAPTER4_TABLES}
+RUN_FIELDS.update({key: ("t_final", "ekf_q_time_basis") for key in CHAPTER5_TABLES})
+
+
+class RunCache:
+    """The runs of profiles, made once per table and per value of the fields those runs depend on."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+        self._runs: dict[tuple, dict] = {}
+
+    def get(self, profile: Profile, tables) -> dict[str, dict]:
+        out = {}
+        for key in tables:
+            if key not in RUN_FIELDS:
+                raise ValueError(f"tables must be among {sorted(RUN_FIELDS)}, got {key!r}")
+            k = (key,) + tuple(getattr(profile, f) for f in RUN_FIELDS[key])
+            if k not in self._runs:
+                self._runs[k] = profile_runs(profile, (key,), self.seed)[key]
+            out[key] = self._runs[k]
+        return out
+
+
+def candidate_scores(profiles=("as_written", "as_run"), tables=FULL_STATE_TABLES, seed: int = 0,
+                     cache: RunCache | None = None) -> dict:
+    """Each Error (%) candidate scored on the Error cells and each T_r candidate on the T_r cells, per profile.
+
+    Returns ``{profile: {"error_pct": {definition: score}, "tr5_s": {definition: score}}}`` (scores without
+    their cells).  The runs of a profile are made once and measured by every definition.
+    """
+    cache = cache or RunCache(seed)
+    out = {}
+    for name in profiles:
+        profile = get_profile(name) if isinstance(name, str) else name
+        runs = cache.get(profile, tables)
+        out[profile.name] = {
+            "error_pct": {d: _summary(score_profile(profile, tables, runs, error_definition=d, metrics=("error_pct",)))
+                          for d in ERROR_DEFINITIONS},
+            "tr5_s": {d: _summary(score_profile(profile, tables, runs, settling_definition=d, metrics=("tr5_s",)))
+                      for d in SETTLING_DEFINITIONS},
+        }
+    return out
+
+
+def ablation(profile: Profile | str = "as_run", tables=FULL_STATE_TABLES, seed: int = 0,
+             cache: RunCache | None = None) -> dict:
+    """Score of ``profile``, of ``profile`` with each switch of :data:`SWITCHES` turned off alone, and with
+    each of :data:`DROPPED_SWITCHES` turned on alone."""
+    profile = get_profile(profile) if isinstance(profile, str) else profile
+    cache = cache or RunCache(seed)
+
+    def score(p: Profile) -> dict:
+        return _summary(score_profile(p, tables, cache.get(p, tables)))
+
+    out = {"all switches": score(profile)}
+    for switch in SWITCHES:
+        out[f"without {switch.name}"] = score(without_switch(profile, switch.name))
+    for switch in DROPPED_SWITCHES:
+        out[f"with {switch.name}"] = score(with_switch(profile, switch.name))
+    return out
+
+
+def length_sweep(profile: Profile | str = "as_run", lengths=(15.0, 20.0, 25.0, 30.0, 40.0, 60.0),
+                 tables=("table_4_5_full_state",), seed: int = 0, cache: RunCache | None = None) -> dict:
+    """Distance to the thesis's cells of ``profile`` run for each simulation length [s] (the others unchanged)."""
+    profile = get_profile(profile) if isinstance(profile, str) else profile
+    cache = cache or RunCache(seed)
+    out = {}
+    for t in lengths:
+        p = replace(profile, t_final=float(t))
+        out[f"{t:g}"] = _summary(score_profile(p, tables, cache.get(p, tables)))
+    return out
+
+
+#: Table groups of :func:`evidence`: the noise-free tables of each chapter, and the EKF-based ones.
+EVIDENCE_GROUPS = {"table_4_5": ("table_4_5_full_state",), "table_5_3": ("table_5_3_follower_full_state",),
+                   "tables_4_5_and_5_3": FULL_STATE_TABLES, "table_4_6": ("table_4_6_ekf",),
+                   "table_5_4": ("table_5_4_follower_ekf",)}
+
+
+def evidence(seed: int = 0, groups=tuple(EVIDENCE_GROUPS)) -> dict:
+    """Everything the report needs to judge the profiles: per table group the score and cells of each profile,
+    the metric candidates and the ablation; the length sweep; the inferred w2 and what the other readings of
+    (4.17) would need; the analytic follower z cell.  JSON-able (``quadlib.reproduction.results.write_json``)."""
+    from quadlib.formation.follower_pd import FollowerPDGains
+
+    cache = RunCache(seed)
+    out: dict = {"seed": seed, "profiles": {n: describe(p) for n, p in PROFILES.items()},
+                 "switches": [{"name": s.name, "values": s.values, "evidence": s.evidence, "verdict": s.verdict,
+                               "adopted": s in SWITCHES} for s in SWITCHES + DROPPED_SWITCHES],
+                 "chapter_5_not_wired": list(CHAPTER5_NOT_WIRED), "groups": {}}
+    for group in groups:
+        tables = EVIDENCE_GROUPS[group]
+        scores = {n: score_profile(p, tables, cache.get(p, tables)) for n, p in PROFILES.items()}
+        out["groups"][group] = {"tables": list(tables), "scores": scores,
+                                "candidates": candidate_scores(tuple(PROFILES), tables, cache=cache),
+                                "ablation": ablation(AS_RUN, tables, cache=cache)}
+    out["length_sweep_table_4_5"] = length_sweep(AS_RUN, cache=cache)
+    w2 = {"as_run (inferred)": inferred_w2(AS_RUN)}
+    for label, p in (("as_run with the corrective thrust term", replace(AS_RUN, ga_thrust_cost="corrective")),
+                     ("as_written with the literal thrust term", replace(AS_WRITTEN, ga_thrust_cost="literal")),
+                     ("as_written", AS_WRITTEN)):
+        try:
+            w2[label] = inferred_w2(p)
+        except ValueError as exc:
+            w2[label] = str(exc)
+    out["w2_from_min_JG_1_2821"] = w2
+    g = FollowerPDGains.thesis_table_5_1()
+    out["follower_z_lag_pct_analytic"] = {"ours": follower_lag_pct(g.kp_z, g.kd_z, t_final=AS_RUN.t_final),
+                                          "thesis": thesis_reported()["table_5_3_follower_full_state"]["PD"]["z"]["error_pct"]}
+    return out
+
+
+def write_evidence(results_dir=None, seed: int = 0) -> dict:
+    """Compute :func:`evidence` and write it to ``results/profile_evidence.json`` (returns it)."""
+    from quadlib.core.paths import RESULTS_DIR
+    from quadlib.reproduction.results import write_json
+
+    data = evidence(seed)
+    write_json(results_dir or RESULTS_DIR, "profile_evidence", data)
+    return data
+
+
+def _summary(score: dict) -> dict:
+    return {k: score[k] for k in ("n_cells", "n_within_factor_2", "median_abs_log10")}
+
+
+def follower_lag_pct(kp_z: float, kd_z: float, climb_rate: float = 0.1, t_final: float = 20.0) -> float:
+    """Analytic steady z Error (%) of a PD with its D term on -z' on the ramp z_ref = c t: 100 (k_D/k_P) c / (c t_f)."""
+    return 100.0 * positive("kd_z", kd_z) / positive("kp_z", kp_z) * climb_rate / (climb_rate * positive("t_final", t_final))
