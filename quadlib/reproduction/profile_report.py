@@ -1,0 +1,90 @@
+"""The two profiles side by side, as Markdown for the report notebook and ``results/profiles.md``.
+
+Reads what :func:`quadlib.reproduction.profiles.write_evidence` computed (``results/profile_evidence.json``:
+every chapter-4/5 run under both profiles, the metric candidates, the ablation) and what
+``python -m quadlib bench ga`` computed (``results/ga_comparison.json``).  Both take minutes to an hour of
+closed-loop runs, so the report renders the committed files instead of recomputing them; the commands above
+regenerate them.  Nothing here computes a number.
+"""
+from __future__ import annotations
+
+from quadlib.reproduction.results import fmt, markdown_table
+
+#: The evidence groups, in the order the report shows them.
+GROUP_TITLES = {
+    "table_4_5": "Table 4.5 (leader, full state)",
+    "table_4_6": "Table 4.6 (leader, EKF)",
+    "table_5_3": "Table 5.3 (followers, full state)",
+    "table_5_4": "Table 5.4 (followers, EKF)",
+    "tables_4_5_and_5_3": "Tables 4.5 + 5.3 (all full-state cells)",
+}
+
+
+def _distance(score: dict) -> str:
+    median = score["median_abs_log10"]
+    median = f"{median:.3f}" if isinstance(median, (int, float)) else str(median)  # e.g. 'never settles'
+    return f"{score['n_within_factor_2']}/{score['n_cells']} within x2, median \\|log10\\| {median}"
+
+
+def profiles_markdown(evidence: dict, ga_comparison: dict | None = None) -> str:
+    """Markdown: distance to the thesis per profile and table, the switches with their evidence, the
+    ablation, the metric candidates, the simulation-length sweep, the inferred w2 and the tuner comparison."""
+    groups = evidence["groups"]
+    out = ["### Distance to the thesis under both profiles", "",
+           markdown_table(["Cells", "as_written", "as_run"],
+                          [[title, _distance(groups[key]["scores"]["as_written"]),
+                            _distance(groups[key]["scores"]["as_run"])]
+                           for key, title in GROUP_TITLES.items() if key in groups])]
+    not_wired = evidence.get("chapter_5_not_wired") or []
+    if not_wired:
+        out += ["", f"Chapter 5 under `as_run` does not yet apply: {', '.join(f'`{s}`' for s in not_wired)} "
+                    "(the formation engine runs the thesis's plant and PD as written)."]
+
+    out += ["", "### The `as_run` hypotheses, each with its evidence", "",
+            markdown_table(["Switch", "Values", "Evidence from the thesis", "Verdict", "Adopted"],
+                           [[s["name"], ", ".join(f"{k} = {v}" for k, v in s["values"].items()), s["evidence"],
+                             s["verdict"], "yes" if s["adopted"] else "no (dropped)"]
+                            for s in evidence["switches"]])]
+
+    for key, title in GROUP_TITLES.items():
+        if key not in groups or "ablation" not in groups[key]:
+            continue
+        out += ["", f"### Ablation, {title}: each switch turned off alone", "",
+                markdown_table(["Profile", "Cells within x2", "Median |log10(ours/thesis)|"],
+                               [[name, f"{s['n_within_factor_2']}/{s['n_cells']}", s["median_abs_log10"]]
+                                for name, s in groups[key]["ablation"].items()])]
+
+    for key, title in GROUP_TITLES.items():
+        candidates = groups.get(key, {}).get("candidates")
+        if not candidates:
+            continue
+        rows = []
+        for metric in sorted({m for per in candidates.values() for m in per}):
+            for definition in sorted({d for per in candidates.values() for d in per.get(metric, {})}):
+                rows.append([metric, definition] + [
+                    _distance(candidates[p][metric][definition]) if definition in candidates[p].get(metric, {})
+                    else "/" for p in ("as_written", "as_run")])
+        out += ["", f"### Metric candidates, {title}", "",
+                markdown_table(["Metric", "Definition", "as_written", "as_run"], rows)]
+
+    sweep = evidence.get("length_sweep_table_4_5")
+    if sweep:
+        out += ["", "### Simulation length (Table 4.5 under `as_run`)", "",
+                markdown_table(["Length [s]", "Cells within x2", "Median |log10|"],
+                               [[f"{float(k):g}", f"{v['n_within_factor_2']}/{v['n_cells']}", v["median_abs_log10"]]
+                                for k, v in sorted(sweep.items(), key=lambda kv: float(kv[0]))])]
+    w2 = evidence.get("w2_from_min_JG_1_2821")
+    if w2:
+        out += ["", "### The GA weight w2 inferred from J_G = 1.2821 of the Table 4.3 gains (the one fitted value)",
+                "", markdown_table(["Cost", "w2"], [[k, v if isinstance(v, str) else fmt(v, 5)] for k, v in w2.items()])]
+    if ga_comparison:
+        methods = ga_comparison["methods"]
+        out += ["", f"### Tuners at the thesis's budget ({ga_comparison['budget_evaluations']} evaluations, "
+                    f"{len(ga_comparison['seeds'])} seeds; Table 4.3's gains score "
+                    f"J_G = {ga_comparison['thesis_gains_JG']:.4f} under the same cost)", "",
+                markdown_table(["Method", "J_G mean", "std", "min", "max", "seeds beating Table 4.3"],
+                               [[name + (" (default)" if name == ga_comparison.get("best_method") else ""),
+                                 m["mean"], m["std"], m["min"], m["max"],
+                                 f"{m['n_beating_thesis_gains']}/{len(ga_comparison['seeds'])}"]
+                                for name, m in methods.items()])]
+    return "\n".join(out) + "\n"
