@@ -113,6 +113,13 @@ class NoiseModel:
         closed loop with it (see the module docstring)."""
         return cls(gps_sigma_xy=0.3, gps_sigma_z=0.5)
 
+    @classmethod
+    def preset(cls, name: str) -> "NoiseModel":
+        """A sensor-quality preset of :data:`SENSOR_PRESETS` (default AHRS/process noise unless the name says)."""
+        if name not in SENSOR_PRESETS:
+            raise ValueError(f"sensor preset must be one of {sorted(SENSOR_PRESETS)}, got {name!r}")
+        return cls(**SENSOR_PRESETS[name])
+
     # --- covariances (e.g. to build a filter matched to this noise) ------------------------------------
     @property
     def measurement_sigmas(self) -> np.ndarray:
@@ -162,3 +169,17 @@ class NoiseModel:
         x[list(VELOCITY_STATES)] += self.accel_sigma * np.sqrt(dt) * w[:len(VELOCITY_STATES)]
         x[list(RATE_STATES)] += self.ang_accel_sigma * np.sqrt(dt) * w[len(VELOCITY_STATES):]
         return x
+
+
+#: Sensor-quality presets (keyword arguments of :class:`NoiseModel`), from RTK-grade to metre-class GPS and a
+#: consumer AHRS.  'rtk' is the default model; 'sbas' is :meth:`NoiseModel.standard_gps` (0.3 m / 0.5 m);
+#: 'metre' a 1 m / 1.5 m single-frequency receiver; 'consumer_ahrs' an uncalibrated consumer AHRS (2 deg roll and
+#: pitch, 5 deg heading) with RTK GPS; 'consumer' both metre-class GPS and the consumer AHRS.
+SENSOR_PRESETS = {
+    "rtk": {},
+    "sbas": {"gps_sigma_xy": 0.3, "gps_sigma_z": 0.5},
+    "metre": {"gps_sigma_xy": 1.0, "gps_sigma_z": 1.5},
+    "consumer_ahrs": {"ahrs_sigma_roll_pitch": float(np.deg2rad(2.0)), "ahrs_sigma_yaw": float(np.deg2rad(5.0))},
+    "consumer": {"gps_sigma_xy": 1.0, "gps_sigma_z": 1.5, "ahrs_sigma_roll_pitch": float(np.deg2rad(2.0)),
+                 "ahrs_sigma_yaw": float(np.deg2rad(5.0))},
+}

@@ -18,11 +18,13 @@ Per control period ``k`` (time ``t_k = k dt``), :meth:`Fleet.step`:
 2. act (same agent, before the next one senses): refresh the guidance, ``u_k = controller(t_k, feedback)``,
    apply the input faults between the command and the plant;
 3. plant: every agent's plant moves to ``x_{k+1}`` (RK4 sub-steps, zero-order hold; the agents are identical,
-   so one batched call);
+   so one batched call), under its wind force of the period if the run has wind
+   (:mod:`quadlib.simulation.disturbance`; the force enters (3.10) as F / m of the PLANT's mass);
 4. predict (every agent): process noise, then the estimator predicts with the COMMAND ``u_k`` (it does not
    know about actuator faults).
 
-Random numbers: each agent draws its measurement and process noise from its own generator only.
+Random numbers: each agent draws its measurement and process noise from its own generator only; its wind gusts
+(and random faults) from child streams spawned from it, so the noise draws do not depend on them.
 """
 from __future__ import annotations
 
@@ -154,6 +156,7 @@ class Agent:
     injector : this agent's :class:`quadlib.simulation.faults.FaultInjector` (default: no faults)
     guidance : optional :class:`Guidance` refreshed before the controller acts
     record_signals : record ``controller.signals`` every step
+    wind : optional :class:`quadlib.simulation.disturbance.WindProcess` (its force [N] acts on the plant)
 
     After :meth:`sense`, :attr:`feedback` is the state the controller sees at this sample.
     """
@@ -161,13 +164,14 @@ class Agent:
     def __init__(self, name: str | None, controller: Controller, x0: np.ndarray, trace: Trace, dt: float,
                  estimator=None, noise=None, rng: np.random.Generator | None = None,
                  injector: FaultInjector | None = None, guidance: Guidance | None = None,
-                 record_signals: bool = False) -> None:
+                 record_signals: bool = False, wind=None) -> None:
         if noise is not None and rng is None:
             raise ValueError("rng must be a numpy.random.Generator when a noise model is given")
         self.name, self.controller, self.trace, self.dt = name, controller, trace, dt
         self.estimator, self.noise, self.rng, self.guidance = estimator, noise, rng, guidance
         self.injector = injector if injector is not None else FaultInjector((), dt, trace.u.shape[0])
         self.record_signals = record_signals
+        self.wind = wind
         self.state = np.array(x0, dtype=float)
         self.trace.x[0] = self.state
         self.feedback = self.state
@@ -229,7 +233,10 @@ class Agent:
 
 
 class Fleet:
-    """Identical agents (same ``params``, same control period ``dt``) stepped together (module docstring)."""
+    """Identical agents (same ``params``, same control period ``dt``) stepped together (module docstring).
+
+    ``params`` are the PLANT's parameters (with a model mismatch they differ from the controllers' nominal ones).
+    """
 
     def __init__(self, agents: Sequence[Agent], params: QuadParams, dt: float, substeps: int) -> None:
         self.agents = tuple(agents)
@@ -240,11 +247,16 @@ class Fleet:
         agent settles."""
         agents = self.agents
         u = [a.act(k, t) for a in agents]
+        accel = None
+        if any(a.wind is not None for a in agents):            # F_wind / m, earth frame [m/s^2]
+            accel = np.stack([np.zeros(3) if a.wind is None else a.wind.force() / self.params.m for a in agents])
         if len(agents) == 1:
-            x_next = (plant_step(agents[0].state, u[0], self.dt, self.params, self.substeps),)
+            x_next = (plant_step(agents[0].state, u[0], self.dt, self.params, self.substeps,
+                                 external_accel=None if accel is None
+                                 else np.broadcast_to(accel[0], np.shape(agents[0].state)[:-1] + (3,))),)
         else:
             x_next = plant_step(np.stack([a.state for a in agents]), np.stack(u), self.dt, self.params,
-                                self.substeps)
+                                self.substeps, external_accel=accel)
         for a, x in zip(agents, x_next):
             a.settle(k, x)
 

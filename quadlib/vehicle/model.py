@@ -77,21 +77,31 @@ def check_not_singular(theta, where: str) -> None:
             f"eq. (3.20) is undefined there")
 
 
-def _rhs_components(x, u, p: QuadParams, sin, cos, tan) -> list:
-    """Right-hand side F(X, U) of eq. (3.30), one entry per state, for any array/symbol library."""
+def _rhs_components(x, u, p: QuadParams, sin, cos, tan, external_accel=None) -> list:
+    """Right-hand side F(X, U) of eq. (3.30), one entry per state, for any array/symbol library.
+
+    ``external_accel`` : optional external acceleration ``[a_x, a_y, a_z]`` [m/s^2] in the earth frame added to
+    (3.10) -- a disturbance force F / m such as wind (:mod:`quadlib.simulation.disturbance`); ``None`` (the
+    thesis's model, used by every controller and filter) adds nothing.
+    """
     phi, theta, psi = x[State.PHI], x[State.THETA], x[State.PSI]
     pr, qr, rr = x[State.P], x[State.Q], x[State.R]  # body rates p, q, r
     thrust = u[Input.T]
     s_phi, c_phi = sin(phi), cos(phi)
     s_th, c_th = sin(theta), cos(theta)
     s_psi, c_psi = sin(psi), cos(psi)
+    acceleration = [
+        (s_psi * s_phi + c_psi * c_phi * s_th) * thrust / p.m,      # (3.10) x-acceleration
+        (c_phi * s_psi * s_th - c_psi * s_phi) * thrust / p.m,      # (3.10) y-acceleration
+        c_th * c_phi * thrust / p.m - p.g,                          # (3.10) z-acceleration
+    ]
+    if external_accel is not None:                                  # + F_ext / m (plant disturbance)
+        acceleration = [a + external_accel[i] for i, a in enumerate(acceleration)]
     return [
         x[State.XDOT],                                              # (3.30) x1' = x4
         x[State.YDOT],                                              #        x2' = x5
         x[State.ZDOT],                                              #        x3' = x6
-        (s_psi * s_phi + c_psi * c_phi * s_th) * thrust / p.m,      # (3.10) x-acceleration
-        (c_phi * s_psi * s_th - c_psi * s_phi) * thrust / p.m,      # (3.10) y-acceleration
-        c_th * c_phi * thrust / p.m - p.g,                          # (3.10) z-acceleration
+        *acceleration,                                              # (3.10)
         pr + s_phi * tan(theta) * qr + c_phi * tan(theta) * rr,     # (3.19)-(3.20) phi'
         c_phi * qr - s_phi * rr,                                    #               theta'
         s_phi / c_th * qr + c_phi / c_th * rr,                      #               psi'
@@ -200,15 +210,45 @@ def plant_substeps(dt: float) -> int:
     return max(1, int(np.ceil(positive("dt", dt) / PLANT_MAX_STEP - 1e-9)))
 
 
-def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, substeps: int | None = None) -> np.ndarray:
+@lru_cache(maxsize=64)
+def disturbed_discrete_dynamics(params: QuadParams, dt: float, substeps: int) -> ca.Function:
+    """CasADi function ``f(x, u, a) -> x_next``: RK4 over ``dt`` [s] of (3.30) with the external acceleration
+    ``a`` [m/s^2] (3,) added to (3.10), both ``u`` and ``a`` held over the period (the disturbed plant)."""
+    positive("dt", dt)
+    positive_int("substeps", substeps)
+    x = ca.SX.sym("x", N_STATES)
+    u = ca.SX.sym("u", N_INPUTS)
+    a = ca.SX.sym("a", 3)
+
+    def f(xs, us):
+        return ca.vertcat(*_rhs_components(xs, us, params, ca.sin, ca.cos, ca.tan, external_accel=a))
+    xn = x
+    for _ in range(substeps):
+        xn = rk4_step(f, xn, u, dt / substeps)
+    return ca.Function("f_dist", [x, u, a], [xn], ["x", "u", "a"], ["x_next"])
+
+
+def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, substeps: int | None = None,
+               external_accel: np.ndarray | None = None) -> np.ndarray:
     """Integrate the plant over one control period ``dt`` [s] with RK4 sub-steps (zero-order-hold input).
 
     ``substeps`` defaults to :func:`plant_substeps`.  Works on one state ``(12,)`` or a batch ``(B, 12)``
-    (the CasADi function built from (3.30) is evaluated column-wise).  Raises :class:`SingularityError` if
-    the pitch angle reaches the Euler singularity and ``FloatingPointError`` on a non-finite state.
+    (the CasADi function built from (3.30) is evaluated column-wise).  ``external_accel`` : optional external
+    acceleration [m/s^2], ``(3,)`` or ``(B, 3)``, held over the period (a disturbance force / plant mass);
+    ``None`` is the undisturbed model.  Raises :class:`SingularityError` if the pitch angle reaches the Euler
+    singularity and ``FloatingPointError`` on a non-finite state.
     """
-    step = discrete_dynamics(params, float(dt), "rk4", substeps or plant_substeps(dt))
-    x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T)).T.reshape(np.shape(x))
+    n_sub = substeps or plant_substeps(dt)
+    if external_accel is None:
+        step = discrete_dynamics(params, float(dt), "rk4", n_sub)
+        x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T)).T.reshape(np.shape(x))
+    else:
+        accel = np.asarray(external_accel, float)
+        if accel.shape != np.shape(x)[:-1] + (3,):
+            raise ValueError(f"external_accel must have shape {np.shape(x)[:-1] + (3,)} (one [a_x a_y a_z] in "
+                             f"m/s^2 per state), got {accel.shape}")
+        step = disturbed_discrete_dynamics(params, float(dt), n_sub)
+        x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T, accel.T)).T.reshape(np.shape(x))
     check_not_singular(x_next[..., State.THETA], "plant_step")
     if not np.all(np.isfinite(x_next)):
         raise FloatingPointError("plant state became non-finite")

@@ -10,7 +10,8 @@ effect (:meth:`Fault.inject`).  Adding a fault is writing one such class; it reg
 
 A :class:`FaultSchedule` is a tuple of faults; the simulation engines turn it into one :class:`FaultInjector` per
 agent, which applies the faults inside the loop, raises per-sample boolean flags (for plots) and counts what
-actually happened (for the run summary).  No randomness is involved: the same schedule on the same run gives
+actually happened (for the run summary).  Apart from :class:`LinkLoss` (seeded per agent), no randomness is
+involved: the same schedule on the same run gives
 the same faults, and the injected noise streams are not touched (a faulty run and its fault-free twin draw
 identical noise).
 
@@ -31,6 +32,9 @@ Faults (``start``/``time``/``duration`` in [s], on the sample grid ``t_k = k dt`
   follower in ``'prediction'`` mode falls back to the naive reference (the leader's current state held
   constant, :func:`quadlib.formation.references.naive_leader_prediction`) for those steps
   (``fault_prediction_loss_steps``, counted per follower).  Formation runs only.
+* :class:`LinkLoss` -- each control step's broadcast P_{L,X}(k) is lost with a given ``probability``, drawn from
+  a child stream of the follower's generator (the one random fault: deterministic per seed); effect as
+  :class:`PredictionLoss` (``fault_link_loss_steps``).
 
 Timing convention: a fault with start ``s`` and duration ``d`` is active at every sample ``t_k`` with
 ``s <= t_k < s + d`` (``duration=None``: until the end of the run), evaluated in whole samples with a
@@ -49,7 +53,7 @@ from quadlib.simulation.faults.base import (
 )
 from quadlib.simulation.faults.actuator import StuckActuator, ThrustLoss
 from quadlib.simulation.faults.measurement import MeasurementDropout, SensorSpike
-from quadlib.simulation.faults.prediction import PredictionLoss
+from quadlib.simulation.faults.prediction import LinkLoss, PredictionLoss
 from quadlib.simulation.faults.schedule import FaultInjector, FaultSchedule, fault_description, fault_intervals
 
 #: The fault classes of this package (a class defined elsewhere registers itself too: :meth:`Fault.registered`).
@@ -61,5 +65,5 @@ FAULT_KINDS = tuple(kind for cls in FAULT_TYPES for kind in cls.kinds)
 FAULT_COUNTERS = tuple(name for cls in FAULT_TYPES for name in cls.counters)
 
 __all__ = ["FAULT_COUNTERS", "FAULT_KINDS", "FAULT_TYPES", "MEASUREMENT_CHANNELS", "MEASUREMENT_COMPONENTS", "STAGES",
-           "Fault", "FaultInjector", "FaultSchedule", "MeasurementDropout", "PredictionLoss", "SensorSpike",
+           "Fault", "FaultInjector", "FaultSchedule", "LinkLoss", "MeasurementDropout", "PredictionLoss", "SensorSpike",
            "StuckActuator", "ThrustLoss", "any_fault_active", "fault_description", "fault_intervals", "sample_index"]

@@ -45,6 +45,9 @@ class Fault:
     * ``counters`` : names of the counters it reports (every run with a fault schedule reports all of them);
     * ``start`` / ``duration`` fields (or :meth:`window`), and :meth:`inject`, its effect.
 
+    A class with ``random = True`` draws its events from a generator: its :meth:`inject` takes a fourth argument,
+    a ``numpy.random.Generator`` (a child stream of the agent's, spawned by the injector).
+
     It may override :meth:`flags` (default: its one kind over its window) and :meth:`check_limits`.  Defining
     the class registers it.  Within a stage the effects of the fault classes apply in the order the classes are
     defined (a dropout before a spike, a stuck actuator before a thrust loss).
@@ -53,6 +56,7 @@ class Fault:
     acts_on: ClassVar[str]
     kinds: ClassVar[tuple[str, ...]]
     counters: ClassVar[tuple[str, ...]]
+    random: ClassVar[bool] = False
     _registry: ClassVar[list[type]] = []
 
     start: float

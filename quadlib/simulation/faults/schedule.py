@@ -100,11 +100,11 @@ class FaultSchedule:
                 raise ValueError(f"{cls}.agent must be one of {list(agents)}, got {f.agent!r}")
 
     def injector(self, dt: float, n_steps: int, agent: str | None = None,
-                 prediction_follower: bool = False) -> "FaultInjector":
+                 prediction_follower: bool = False, rng: np.random.Generator | None = None) -> "FaultInjector":
         """The :class:`FaultInjector` of ``agent`` (``None``: single-agent run) for ``n_steps`` periods of ``dt``.
 
         ``prediction_follower``: the agent is a follower using the leader's prediction (receives prediction
-        faults with ``agent=None``).
+        faults with ``agent=None``); ``rng``: the agent's generator (needed by random faults, e.g. LinkLoss).
         """
         mine = []
         for f in self.faults:
@@ -113,7 +113,7 @@ class FaultSchedule:
                     mine.append(f)
             elif f.agent == agent:
                 mine.append(f)
-        return FaultInjector(tuple(mine), dt, n_steps)
+        return FaultInjector(tuple(mine), dt, n_steps, rng)
 
     def describe(self) -> list[dict]:
         """JSON-able description of the schedule (stored in run metadata)."""
@@ -127,9 +127,12 @@ class FaultInjector:
     ----------
     flags : per fault kind present, a boolean (K+1,) array on the sample grid: the fault is active at t_k
     counters : the counters of every registered fault class, counting what was actually done (module docstring)
+
+    ``rng`` : the agent's generator; random fault classes draw from ONE child stream spawned from it (only if the
+    agent has such a fault), so the agent's own noise draws are unchanged.
     """
 
-    def __init__(self, faults: tuple, dt: float, n_steps: int) -> None:
+    def __init__(self, faults: tuple, dt: float, n_steps: int, rng: np.random.Generator | None = None) -> None:
         self.faults = faults
         n = n_steps + 1
         self.n_steps = n_steps
@@ -139,10 +142,17 @@ class FaultInjector:
             for kind, mask in f.flags(dt, n).items():
                 self.flags[kind] = self.flags.get(kind, np.zeros(n, dtype=bool)) | mask
         self._effects: dict[str, list[Effect]] = {stage: [] for stage in STAGES}
+        fault_rng = None
+        if any(type(f).random for f in faults):
+            if not isinstance(rng, np.random.Generator):
+                raise ValueError(f"rng must be a numpy.random.Generator for the random faults "
+                                 f"{sorted({type(f).__name__ for f in faults if type(f).random})}, got {rng!r}")
+            fault_rng = rng.spawn(1)[0]
         for cls in Fault.registered():
             mine = tuple(f for f in faults if type(f) is cls)
             if mine:
-                self._effects[cls.acts_on].append(cls.inject(mine, dt, n))
+                effect = cls.inject(mine, dt, n, fault_rng) if cls.random else cls.inject(mine, dt, n)
+                self._effects[cls.acts_on].append(effect)
 
     @property
     def has_input_faults(self) -> bool:

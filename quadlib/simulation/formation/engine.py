@@ -86,7 +86,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     ref_h = np.full((n_steps, n, max(horizons) + 1, N_STATES), np.nan) if record else None
 
     streams = np.random.default_rng(sc.seed).spawn(n)              # one child stream per agent
-    injectors = [sc.faults.injector(dt, n_steps, a.name, a.name in sc.prediction_followers) for a in agents]
+    injectors = [sc.faults.injector(dt, n_steps, a.name, a.name in sc.prediction_followers, rng=streams[i])
+                 for i, a in enumerate(agents)]
     estimators = [None] * n
     if sc.estimator:
         from quadlib.estimation.ekf import EKF
@@ -94,8 +95,9 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
 
     def make_agent(i: int, controller: Controller, guidance=None) -> Agent:
         trace = Trace(**{name: arr[:, i] for name, arr in stacked.items()})
+        wind = None if sc.wind is None else sc.wind.process(dt, streams[i].spawn(1)[0])   # own child stream
         return Agent(agents[i].name, controller, np.asarray(agents[i].x0), trace, dt, estimators[i], sc.noise,
-                     streams[i], injectors[i], guidance)
+                     streams[i], injectors[i], guidance, wind=wind)
 
     leader = make_agent(0, _leader_controller(sc))
     fleet_agents, guidances = [leader], []
@@ -116,7 +118,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=n_steps, desc="formation run")
-    Fleet(fleet_agents, params, dt, plant_substeps(dt)).run(t, after_step=None if bar is None else
+    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt)).run(t, after_step=None if bar is None else
                                                              lambda k: bar.update(1))
     if bar is not None:
         bar.close()

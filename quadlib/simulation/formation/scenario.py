@@ -11,6 +11,7 @@ from quadlib.control.pd import PDGains
 from quadlib.core.validate import finite_array, non_negative, positive
 from quadlib.formation.follower_pd import FollowerPDGains
 from quadlib.formation.geometry import FormationGeometry
+from quadlib.simulation.disturbance import PlantMismatch, Wind
 from quadlib.simulation.faults import FaultSchedule
 from quadlib.vehicle.model import N_STATES, State, plant_substeps
 from quadlib.vehicle.params import InputLimits, QuadParams
@@ -92,6 +93,9 @@ class FormationScenario:
     faults : :class:`quadlib.simulation.faults.FaultSchedule` (or an iterable of faults) naming the agents they hit;
         measurement faults need ``estimator=True``; a ``PredictionLoss`` needs NMPC followers in
         ``'prediction'`` mode
+    wind : :class:`quadlib.simulation.disturbance.Wind` acting on every agent's plant (``None``: calm air)
+    mismatch : :class:`quadlib.simulation.disturbance.PlantMismatch` of every agent's plant; the controllers and
+        EKFs keep the nominal ``params`` (``None``: the plant is the nominal model)
     """
 
     leader: AgentSpec
@@ -114,6 +118,8 @@ class FormationScenario:
     seed: int = 0
     record_horizons: bool = True
     faults: Any = ()
+    wind: Any = None
+    mismatch: Any = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.leader, AgentSpec):
@@ -205,6 +211,11 @@ class FormationScenario:
                                  f"short for the 'prediction' reference mode")
         if not isinstance(self.limits, InputLimits):
             raise ValueError(f"FormationScenario.limits must be an InputLimits, got {type(self.limits).__name__}")
+        if self.wind is not None and not isinstance(self.wind, Wind):
+            raise ValueError(f"FormationScenario.wind must be None or a Wind, got {type(self.wind).__name__}")
+        if self.mismatch is not None and not isinstance(self.mismatch, PlantMismatch):
+            raise ValueError(f"FormationScenario.mismatch must be None or a PlantMismatch, "
+                             f"got {type(self.mismatch).__name__}")
         object.__setattr__(self, "faults", FaultSchedule.coerce(self.faults))
         self.faults.check(t_final, dt, agents=names, prediction_followers=self.prediction_followers,
                           followers=[a.name for a in followers], estimator=bool(self.estimator), limits=self.limits)
@@ -225,6 +236,11 @@ class FormationScenario:
     def params(self) -> QuadParams:
         """The (identical) model parameters of every agent."""
         return self.leader.params
+
+    @property
+    def plant_params(self) -> QuadParams:
+        """The parameters of every agent's PLANT: ``params`` with the ``mismatch`` applied."""
+        return self.params if self.mismatch is None else self.mismatch.apply(self.params)
 
     @property
     def n_steps(self) -> int:
@@ -282,6 +298,10 @@ class FormationScenario:
         }
         if len(self.faults):                       # fault-free descriptions are unchanged
             out["faults"] = self.faults.describe()
+        if self.wind is not None:                  # calm, nominal descriptions are unchanged
+            out["wind"] = settings(self.wind)
+        if self.mismatch is not None:
+            out["mismatch"] = settings(self.mismatch)
         return out
 
 
