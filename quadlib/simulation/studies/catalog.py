@@ -47,10 +47,36 @@ def _formation_sensors(quick: bool) -> StudyDefinition:
                     "PD and NMPC")
 
 
+#: One-factor-at-a-time sweeps of the robustness study (each from the nominal run; the defaults are the levels
+#: 0 m/s, RTK x1, nominal mass and inertia, no link loss).
+ROBUSTNESS_SWEEPS = {
+    "wind_speed_mps": (0.0, 3.0, 6.0, 9.0, 12.0),
+    "gust_intensity_mps": (1.0, 3.0),
+    "gps_noise_scale": (3.0, 10.0, 25.0, 50.0),
+    "sensor": ("consumer_ahrs", "consumer"),
+    "mass_scale": (0.7, 1.05),
+    "inertia_scale": (0.7, 1.3),
+    "link_loss_probability": (0.3, 0.9),
+}
+
+
+def _robustness(quick: bool) -> StudyDefinition:
+    sweeps = ({"wind_speed_mps": (0.0, 6.0), "gps_noise_scale": (10.0,)} if quick else ROBUSTNESS_SWEEPS)
+    return StudyDefinition(
+        name="robustness-quick" if quick else "robustness", run_kind="formation",
+        factors={"controller": ("pd", "nmpc"), "follower_reference": ("prediction", "naive"),
+                 "estimator": (False, True), "t_final": (2.0,) if quick else (8.0,)},
+        sweeps=sweeps, seeds=(0,) if quick else (0, 1),
+        description="chapter-5 'V' formation under plant disturbances, one factor at a time: wind (mean 0-12 m/s, "
+                    "gusts), GPS noise (x1-x50 RTK), sensor presets, mass/inertia mismatch, leader-link loss; "
+                    "PD vs NMPC, prediction vs naive references, with and without the EKF")
+
+
 #: The named studies.
 STUDIES = {
     "formation": NamedStudy(_formation_grid(False), _formation_grid(True)),
     "formation-sensors": NamedStudy(_formation_sensors(False), _formation_sensors(True)),
+    "robustness": NamedStudy(_robustness(False), _robustness(True)),
 }
 
 

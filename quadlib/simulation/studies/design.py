@@ -72,6 +72,17 @@ def _digest(obj: Any, n: int) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:n]
 
 
+def _checked_levels(factor, name: str, spec) -> Levels:
+    """``spec`` as :class:`Levels` checked against ``factor`` (non-empty, allowed, distinct)."""
+    spec = spec if isinstance(spec, Levels) else Levels(spec)
+    if not spec.values:
+        raise ValueError(f"empty design: factor {name!r} has no levels")
+    values = tuple(factor.check(v) for v in spec.values)
+    if len(set(values)) != len(values):
+        raise ValueError(f"factor {name!r}: levels repeat, got {spec.values!r}")
+    return Levels(values)
+
+
 def run_id_of(kind: RunKind, factors: Mapping[str, Any], seed: int) -> str:
     """Identity of a run: hash of the run kind, its version, every factor value and the seed."""
     return _digest({"kind": kind.name, "version": kind.version, "seed": int(seed),
@@ -94,6 +105,9 @@ class StudyDefinition:
     n_samples, sample_seed : size and seed of a random sample
     keep_series : store each run's time series too
     description : for the reader
+    sweeps : optional one-factor-at-a-time sweeps (grid designs only): factor name -> levels.  Every grid point
+        is run at each level of each sweep factor with the other sweep factors at their defaults (a union of
+        sweeps, not their product); a sweep factor may not also be a grid factor
     """
 
     name: str
@@ -105,6 +119,7 @@ class StudyDefinition:
     sample_seed: int = 0
     keep_series: bool = False
     description: str = ""
+    sweeps: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", self.name):
@@ -129,15 +144,23 @@ class StudyDefinition:
                 if isinstance(spec, (str, bytes)) or not (isinstance(spec, Levels) or hasattr(spec, "__iter__")):
                     raise ValueError(f"factor {name!r}: give its levels as a sequence (e.g. ({spec!r},)) or a Range, "
                                      f"got {spec!r}")
-                spec = spec if isinstance(spec, Levels) else Levels(spec)
-                if not spec.values:
-                    raise ValueError(f"empty design: factor {name!r} has no levels")
-                values = tuple(factor.check(v) for v in spec.values)
-                if len(set(values)) != len(values):
-                    raise ValueError(f"factor {name!r}: levels repeat, got {spec.values!r}")
-                spec = Levels(values)
+                spec = _checked_levels(factor, name, spec)
             factors[name] = spec
         object.__setattr__(self, "factors", factors)
+        if self.sweeps is not None:
+            if self.design != "grid":
+                raise ValueError("StudyDefinition.sweeps need design='grid'")
+            if not isinstance(self.sweeps, Mapping) or not self.sweeps:
+                raise ValueError(f"StudyDefinition.sweeps must map factor names to levels, got {self.sweeps!r}")
+            sweeps = {}
+            for name, spec in self.sweeps.items():
+                factor = kind.factor(name)
+                if name in factors:
+                    raise ValueError(f"factor {name!r} is both a grid factor and a sweep")
+                if isinstance(spec, (str, bytes, Range)) or not (isinstance(spec, Levels) or hasattr(spec, "__iter__")):
+                    raise ValueError(f"sweep {name!r}: give its levels as a sequence, got {spec!r}")
+                sweeps[name] = _checked_levels(factor, name, spec)
+            object.__setattr__(self, "sweeps", sweeps)
         if isinstance(self.seeds, (str, bytes)) or not hasattr(self.seeds, "__iter__"):
             raise ValueError(f"StudyDefinition.seeds must be a sequence of seeds, got {self.seeds!r}")
         seeds = tuple(positive_int("StudyDefinition.seeds[]", s, minimum=0) for s in self.seeds)
@@ -167,10 +190,13 @@ class StudyDefinition:
         included)."""
         def spec(s):
             return {"range": [s.low, s.high]} if isinstance(s, Range) else {"levels": list(s.values)}
-        return {"name": self.name, "run_kind": self.kind.describe(), "design": self.design,
-                "factors": [[name, spec(s)] for name, s in self.factors.items()], "seeds": list(self.seeds),
-                "n_samples": self.n_samples, "sample_seed": self.sample_seed if self.design == "sample" else None,
-                "keep_series": bool(self.keep_series)}
+        out = {"name": self.name, "run_kind": self.kind.describe(), "design": self.design,
+               "factors": [[name, spec(s)] for name, s in self.factors.items()], "seeds": list(self.seeds),
+               "n_samples": self.n_samples, "sample_seed": self.sample_seed if self.design == "sample" else None,
+               "keep_series": bool(self.keep_series)}
+        if self.sweeps is not None:                     # definitions without sweeps keep their hash
+            out["sweeps"] = [[name, spec(s)] for name, s in self.sweeps.items()]
+        return out
 
     @property
     def definition_hash(self) -> str:
@@ -181,7 +207,11 @@ class StudyDefinition:
         """The design points (values of the varied factors), before seeds and canonicalisation."""
         names = list(self.factors)
         if self.design == "grid":
-            return [dict(zip(names, combo)) for combo in itertools.product(*(self.factors[n].values for n in names))]
+            grid = [dict(zip(names, combo)) for combo in itertools.product(*(self.factors[n].values for n in names))]
+            if self.sweeps is None:
+                return grid
+            return [{**point, name: value} for point in grid for name, levels in self.sweeps.items()
+                    for value in levels.values]
         kind, rng = self.kind, np.random.default_rng(self.sample_seed)
         points = []
         for _ in range(self.n_samples):

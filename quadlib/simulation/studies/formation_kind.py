@@ -1,12 +1,19 @@
 """The ``'formation'`` run kind: the chapter-5 'V' formation of section 5.3 under varied controllers, follower
-references, estimation and sensor quality.
+references, estimation, sensor quality and PLANT disturbances (wind, mass/inertia mismatch, leader-link loss).
 
 One run is ``FormationScenario.thesis(...)`` (leader on the section 5.3 helix, F1 and F2 starting 1.41 m from
 their slots of the 'V', thesis gains of Tables 4.3/5.1, NMPC settings of Table 4.4/5.2 with the default
 backend) simulated by :func:`quadlib.simulation.formation.run_formation`.  The injected noise is the
 project's :class:`quadlib.estimation.noise.NoiseModel` with its GPS, AHRS and process-noise sigmas multiplied
 by the scale factors (1 = RTK-grade GPS, a MEMS AHRS; ``gps_noise_scale = 15`` is 0.3 m horizontal, the
-metre-class receiver of ``NoiseModel.standard_gps``).
+metre-class receiver of ``NoiseModel.standard_gps``), applied on top of the ``sensor`` preset
+(:data:`quadlib.estimation.noise.SENSOR_PRESETS`).
+
+Disturbances act on the plants only (:mod:`quadlib.simulation.disturbance`; the controllers and EKFs keep the
+nominal model): a mean wind of ``wind_speed_mps`` blowing towards +y (across the helix's start) with gusts of
+``gust_intensity_mps`` per axis (time constant 2 s, drag coefficient 0.03 N s/m), the plant's mass and
+inertias scaled by ``mass_scale`` / ``inertia_scale``, and a :class:`quadlib.simulation.faults.LinkLoss` of
+``link_loss_probability`` per step on every follower's link.
 
 Metrics (computed here from the run's arrays; no reproduction-layer code):
 
@@ -24,7 +31,9 @@ reaches the Euler singularity (3.20) stops with ``outcome = 'singularity'``.
 Factors without effect, mapped onto the run that is simulated (:func:`canonical_point`): PD followers always
 take the leader's CURRENT state (the naive reference, section 5.2.2), so ``follower_reference`` of a PD run is
 stored as ``'naive'``; without the EKF the controllers see the true state, so the GPS and AHRS scales of such a
-run are stored as 1 (the measurements are drawn but unused).
+run are stored as 1 and its sensor as ``'rtk'`` (the measurements are drawn but unused); only NMPC followers in
+``'prediction'`` mode receive the leader's broadcast, so the ``link_loss_probability`` of any other run is stored
+as 0.
 """
 from __future__ import annotations
 
@@ -32,7 +41,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from quadlib.estimation.noise import NoiseModel
+from quadlib.estimation.noise import SENSOR_PRESETS, NoiseModel
+from quadlib.simulation.disturbance import SCALE_RANGE, PlantMismatch, Wind
+from quadlib.simulation.faults import LinkLoss
 from quadlib.simulation.formation import CONTROLLERS, REFERENCE_MODES, FormationScenario, run_formation
 from quadlib.simulation.studies.kinds import FactorSpec, MetricSpec, RunKind, RunOutput, register_run_kind
 from quadlib.vehicle.model import State
@@ -54,6 +65,18 @@ FACTORS = (
     FactorSpec("process_noise_scale", "float", 1.0, low=0.0, high=50.0, unit="x default",
                doc="multiplies the random accelerations of NoiseModel (0.02 m s^-1.5, 0.02 rad s^-1.5)"),
     FactorSpec("t_final", "float", 60.0, low=0.5, high=600.0, unit="s", doc="simulated duration"),
+    FactorSpec("sensor", "choice", "rtk", levels=tuple(SENSOR_PRESETS),
+               doc="sensor-quality preset of NoiseModel (RTK-grade to metre-class GPS, consumer AHRS)"),
+    FactorSpec("wind_speed_mps", "float", 0.0, low=0.0, high=30.0, unit="m/s",
+               doc="mean wind speed, blowing towards +y (plant force c_w w, c_w = 0.03 N s/m)"),
+    FactorSpec("gust_intensity_mps", "float", 0.0, low=0.0, high=15.0, unit="m/s",
+               doc="standard deviation of the first-order (Dryden-like) gusts per axis, tau = 2 s"),
+    FactorSpec("mass_scale", "float", 1.0, low=SCALE_RANGE[0], high=SCALE_RANGE[1], unit="x nominal",
+               doc="plant mass / the controllers' nominal mass"),
+    FactorSpec("inertia_scale", "float", 1.0, low=SCALE_RANGE[0], high=SCALE_RANGE[1], unit="x nominal",
+               doc="plant inertias / the controllers' nominal inertias"),
+    FactorSpec("link_loss_probability", "float", 0.0, low=0.0, high=1.0, unit="per step",
+               doc="probability that a step's leader broadcast is lost on a follower's link"),
 )
 
 METRICS = (
@@ -66,6 +89,7 @@ METRICS = (
     MetricSpec("nmpc_fallbacks", "int64", doc="NMPC periods that applied the shifted previous plan, all agents"),
     MetricSpec("nmpc_failures", "int64", doc="NMPC solver failures, all agents"),
     MetricSpec("ekf_rejected_gate", "int64", doc="measurements rejected by the EKF's innovation gate, all agents"),
+    MetricSpec("link_loss_steps", "int64", doc="leader broadcasts lost on the followers' links, all followers"),
 )
 
 #: Columns of a run's time series (one row per control period).
@@ -79,12 +103,15 @@ def canonical_point(factors: dict) -> dict:
         out["follower_reference"] = "naive"
     if not out["estimator"]:
         out["gps_noise_scale"] = out["ahrs_noise_scale"] = 1.0
+        out["sensor"] = "rtk"
+    if out["controller"] != "nmpc" or out["follower_reference"] != "prediction":
+        out["link_loss_probability"] = 0.0
     return out
 
 
-def noise_model(gps_scale: float, ahrs_scale: float, process_scale: float) -> NoiseModel:
-    """The project's default :class:`NoiseModel` with its sigmas scaled."""
-    base = NoiseModel()
+def noise_model(gps_scale: float, ahrs_scale: float, process_scale: float, sensor: str = "rtk") -> NoiseModel:
+    """The :class:`NoiseModel` of the ``sensor`` preset with its sigmas scaled."""
+    base = NoiseModel.preset(sensor)
     return replace(base, gps_sigma_xy=base.gps_sigma_xy * gps_scale, gps_sigma_z=base.gps_sigma_z * gps_scale,
                    ahrs_sigma_roll_pitch=base.ahrs_sigma_roll_pitch * ahrs_scale,
                    ahrs_sigma_yaw=base.ahrs_sigma_yaw * ahrs_scale, accel_sigma=base.accel_sigma * process_scale,
@@ -93,10 +120,18 @@ def noise_model(gps_scale: float, ahrs_scale: float, process_scale: float) -> No
 
 def formation_scenario(factors: dict, seed: int) -> FormationScenario:
     """The :class:`FormationScenario` of one point."""
-    noise = noise_model(factors["gps_noise_scale"], factors["ahrs_noise_scale"], factors["process_noise_scale"])
+    noise = noise_model(factors["gps_noise_scale"], factors["ahrs_noise_scale"], factors["process_noise_scale"],
+                        factors["sensor"])
+    wind = None
+    if factors["wind_speed_mps"] > 0 or factors["gust_intensity_mps"] > 0:
+        wind = Wind.horizontal(factors["wind_speed_mps"], factors["gust_intensity_mps"], direction_deg=90.0)
+    mismatch = PlantMismatch(factors["mass_scale"], factors["inertia_scale"])
+    p_loss = factors["link_loss_probability"]
     return FormationScenario.thesis(controller=factors["controller"], estimator=factors["estimator"],
                                     t_final=factors["t_final"], follower_reference=factors["follower_reference"],
-                                    noise=noise, seed=seed, record_horizons=False)
+                                    noise=noise, seed=seed, record_horizons=False, wind=wind,
+                                    mismatch=None if mismatch.is_nominal else mismatch,
+                                    faults=(LinkLoss(p_loss),) if p_loss > 0 else ())
 
 
 def formation_metrics(result) -> tuple[dict, bool, dict]:
@@ -118,7 +153,7 @@ def formation_metrics(result) -> tuple[dict, bool, dict]:
         "tracking_error_max_m": float(e_tracking[steady].max()),
         "min_distance_m": float(distance.min()),
         "nmpc_fallbacks": total("nmpc_fallbacks"), "nmpc_failures": total("nmpc_failures"),
-        "ekf_rejected_gate": total("ekf_rejected_gate"),
+        "ekf_rejected_gate": total("ekf_rejected_gate"), "link_loss_steps": total("fault_link_loss_steps"),
     }
     finite = np.all(np.isfinite(result.x))
     diverged = not finite or bool(e_formation.max() > DIVERGENCE_M or e_tracking.max() > DIVERGENCE_M)
@@ -135,6 +170,7 @@ def run_formation_point(factors: dict, seed: int, keep_series: bool) -> RunOutpu
 
 
 FORMATION = register_run_kind(RunKind(
-    name="formation", version="1", run=run_formation_point, factors=FACTORS, metrics=METRICS,
+    name="formation", version="2", run=run_formation_point, factors=FACTORS, metrics=METRICS,
     canonical=canonical_point, series=SERIES,
-    doc="chapter-5 'V' formation (section 5.3) under controller, follower reference, EKF and noise factors"))
+    doc="chapter-5 'V' formation (section 5.3) under controller, follower reference, EKF, noise, wind, "
+        "mismatch and link-loss factors"))
