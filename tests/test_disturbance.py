@@ -195,3 +195,55 @@ def test_link_loss_in_a_formation_run_falls_back_and_is_counted():
     total = run_formation(FormationScenario.thesis(faults=(PredictionLoss(0.0, 1.0),), **kw))
     always = run_formation(FormationScenario.thesis(faults=(LinkLoss(1.0),), **kw))
     assert np.array_equal(always.x, total.x)     # p = 1 is a permanent prediction loss
+
+
+# --- the robustness study's design and analysis ----------------------------------------------------------------
+
+def test_sweeps_vary_one_factor_at_a_time_and_are_validated():
+    from quadlib.simulation.studies.catalog import ROBUSTNESS_SWEEPS, get_study
+    from quadlib.simulation.studies.design import StudyDefinition
+
+    d = StudyDefinition("s", "formation", {"controller": ("pd",), "estimator": (True,)},
+                        sweeps={"wind_speed_mps": (0.0, 5.0), "mass_scale": (0.8,)})
+    points = [(r.factors["wind_speed_mps"], r.factors["mass_scale"]) for r in d.runs()]
+    assert points == [(0.0, 1.0), (5.0, 1.0), (0.0, 0.8)]          # union of sweeps, the nominal point once
+    plain = StudyDefinition("s", "formation", {"controller": ("pd",), "estimator": (True,)})
+    assert "sweeps" not in plain.describe() and d.definition_hash != plain.definition_hash
+    with pytest.raises(ValueError, match="factor 'controller' is both a grid factor and a sweep"):
+        StudyDefinition("s", "formation", {"controller": ("pd",)}, sweeps={"controller": ("nmpc",)})
+    with pytest.raises(ValueError, match="factor 'mass_scale': level 2.0 is not allowed"):
+        StudyDefinition("s", "formation", {}, sweeps={"mass_scale": (2.0,)})
+    with pytest.raises(ValueError, match="sweeps need design='grid'"):
+        StudyDefinition("s", "formation", {"wind_speed_mps": (1.0,)}, design="sample", n_samples=2,
+                        sweeps={"mass_scale": (0.8,)})
+    full = get_study("robustness")
+    assert set(full.sweeps) == set(ROBUSTNESS_SWEEPS) and 100 < len(full.runs()) < 200
+    # link loss only reaches NMPC followers in 'prediction' mode; sensors only matter with the EKF
+    for r in full.runs():
+        if r.factors["link_loss_probability"] > 0:
+            assert r.factors["controller"] == "nmpc" and r.factors["follower_reference"] == "prediction"
+        if not r.factors["estimator"]:
+            assert r.factors["sensor"] == "rtk" and r.factors["gps_noise_scale"] == 1.0
+
+
+def test_robustness_analysis_on_hand_made_rows():
+    from quadlib.reproduction import robustness as rb
+
+    defaults = {"wind_speed_mps": 0.0, "mass_scale": 1.0}
+    sweeps = {"wind_speed_mps": (0.0, 5.0, 10.0), "mass_scale": (0.8,)}
+    factors = ("controller", "follower_reference", "estimator", "wind_speed_mps", "mass_scale")
+
+    def row(c, ref, wind, seed, ok, err, mass=1.0):
+        return {"controller": c, "follower_reference": ref, "estimator": False, "wind_speed_mps": wind,
+                "mass_scale": mass, "seed": seed, "success": ok, "formation_error_median_m": err}
+    rows = [row("nmpc", "prediction", w, s, w < 10, 0.1 + w / 100) for w in (0.0, 5.0, 10.0) for s in (0, 1)]
+    rows += [row("nmpc", "naive", w, s, w < 5 or s == 0, 0.2 + w / 100) for w in (0.0, 5.0, 10.0) for s in (0, 1)]
+    rows.append(row("nmpc", "naive", 0.0, 0, False, None, mass=0.8))
+    table = rb.success_table(rows, "wind_speed_mps", sweeps, defaults)
+    assert table["NMPC naive"] == {0.0: (2, 2), 5.0: (1, 2), 10.0: (1, 2)}
+    assert rb.break_point(table["NMPC prediction"]) == 10.0 and rb.break_point(table["NMPC naive"]) == 5.0
+    assert rb.break_point({0.0: (2, 2)}) is None
+    cmp = rb.paired_comparison(rows, factors, ("nmpc", "prediction"), ("nmpc", "naive"), ignore=("follower_reference",))
+    assert cmp["pairs"] == 6 and cmp["both_succeeded"] == 3 and cmp["better_wins"] == 3
+    assert cmp["better_successes"] == 4 and cmp["worse_successes"] == 4 and rb.claim_holds(cmp)
+    assert rb.config_labels(rows) == ["NMPC naive", "NMPC prediction"]
