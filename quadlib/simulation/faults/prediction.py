@@ -11,6 +11,16 @@ from quadlib.core.validate import in_range, non_negative, positive
 from quadlib.simulation.faults.base import Effect, Fault, _agent
 
 
+def _drop(lost: np.ndarray, counter: str) -> Effect:
+    """The effect that loses the broadcast at the samples where ``lost`` is set, counting into ``counter``."""
+    def effect(k: int, prediction, counters: dict):
+        if lost[k]:
+            counters[counter] += 1
+            return None
+        return prediction
+    return effect
+
+
 @dataclass(frozen=True)
 class PredictionLoss(Fault):
     """The leader's NMPC prediction P_{L,X}(k) is not received; NMPC followers use the naive reference instead.
@@ -41,13 +51,7 @@ class PredictionLoss(Fault):
         lost = np.zeros(n_samples, dtype=bool)
         for f in faults:
             lost |= f.mask(dt, n_samples)
-
-        def effect(k: int, prediction, counters: dict):
-            if lost[k]:
-                counters["fault_prediction_loss_steps"] += 1
-                return None
-            return prediction
-        return effect
+        return _drop(lost, "fault_prediction_loss_steps")
 
 
 @dataclass(frozen=True)
@@ -87,10 +91,4 @@ class LinkLoss(Fault):
         lost = np.zeros(n_samples, dtype=bool)
         for f in faults:                                   # one uniform draw per sample and fault, always
             lost |= f.mask(dt, n_samples) & (rng.random(n_samples) < f.probability)
-
-        def effect(k: int, prediction, counters: dict):
-            if lost[k]:
-                counters["fault_link_loss_steps"] += 1
-                return None
-            return prediction
-        return effect
+        return _drop(lost, "fault_link_loss_steps")
