@@ -50,7 +50,7 @@ def _formation_sensors(quick: bool) -> StudyDefinition:
 #: One-factor-at-a-time sweeps of the robustness study (each from the nominal run; the defaults are the levels
 #: 0 m/s, RTK x1, nominal mass and inertia, no link loss).
 ROBUSTNESS_SWEEPS = {
-    "wind_speed_mps": (0.0, 3.0, 6.0, 9.0, 12.0),
+    "wind_speed_mps": (0.0, 5.0, 10.0, 15.0, 20.0, 25.0),
     "gust_intensity_mps": (1.0, 3.0),
     "gps_noise_scale": (3.0, 10.0, 25.0, 50.0),
     "sensor": ("consumer_ahrs", "consumer"),
@@ -67,7 +67,7 @@ def _robustness(quick: bool) -> StudyDefinition:
         factors={"controller": ("pd", "nmpc"), "follower_reference": ("prediction", "naive"),
                  "estimator": (False, True), "t_final": (2.0,) if quick else (8.0,)},
         sweeps=sweeps, seeds=(0,) if quick else (0, 1),
-        description="chapter-5 'V' formation under plant disturbances, one factor at a time: wind (mean 0-12 m/s, "
+        description="chapter-5 'V' formation under plant disturbances, one factor at a time: wind (mean 0-25 m/s, "
                     "gusts), GPS noise (x1-x50 RTK), sensor presets, mass/inertia mismatch, leader-link loss; "
                     "PD vs NMPC, prediction vs naive references, with and without the EKF")
 
