@@ -60,13 +60,17 @@ NOTEBOOKS = (
                   "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json")),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "
                                  "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4.",
-                 _figs(*[f"5.{n}" for n in range(4, 27)]),
+                 _figs(*[f"5.{n}" for n in range(4, 27)], "nb05_formation_top_view"),
                  ("table_5_1_follower_pd.json", "table_5_1_follower_pd.md", "table_5_3_follower_full_state.json",
                   "table_5_3_follower_full_state.md", "table_5_4_follower_ekf.json", "table_5_4_follower_ekf.md",
                   "prediction_ablation.json", "prediction_ablation.md", "formation_summary.json",
                   "chapter_5_scenario.json", "table_5_2_follower_nmpc.json")),
-    NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, with PASS/FAIL.",
-                 (), ("reproduction.md", "reproduction.json", "figures_index.json")),
+    NotebookSpec("07_robustness", "Monte Carlo robustness study on Dask: wind, plant mismatch, sensor quality, "
+                                  "link loss; where PD and NMPC break; the thesis's claims under disturbance.",
+                 _figs("nb07_success_rate", "nb07_formation_error"), ("robustness.json", "robustness.md")),
+    NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, both profiles, with "
+                                           "PASS/FAIL.",
+                 (), ("reproduction.md", "reproduction.json", "figures_index.json", "profiles.md")),
 )
 #: Seconds a single cell may run before the execution fails (a hung cell must not hang CI).
 CELL_TIMEOUT_FULL = 3600
