@@ -152,7 +152,9 @@ def follower_cost_terms(gains, leader_states, case: FollowerTuningCase, config: 
     except (SingularityError, FloatingPointError):
         if g.shape[0] == 1:
             return np.full((1, len(COST_TERMS)), DIVERGED_COST)
-        return np.vstack([follower_cost_terms(row, leader_states, case, config, params, limits) for row in g])
+        half = g.shape[0] // 2  # bisect down to the diverging gain sets (see quadlib.tuning.ga.cost_terms)
+        return np.vstack([follower_cost_terms(g[:half], leader_states, case, config, params, limits),
+                          follower_cost_terms(g[half:], leader_states, case, config, params, limits)])
     return ise_isc_terms((s["e_vx"], s["e_vy"], s["e_z"], s["e_phi"], s["e_theta"], s["e_psidot"]), s["u"],
                          config.dt, config.w1, config.w2, params.hover_thrust)              # (5.43)-(5.48)
 

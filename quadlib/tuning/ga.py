@@ -103,8 +103,9 @@ def cost_terms(gains, reference, x0, config: GAConfig, params: QuadParams = Quad
     """Per-axis costs (4.15)-(4.20) for a batch of gain sets ``(B, 8)`` -> array ``(B, 6)``.
 
     All B closed loops are simulated together.  If the batch fails numerically (a diverging gain set
-    reaching the Euler singularity), each gain set is re-simulated alone and the diverging ones get
-    :data:`DIVERGED_COST` on every term.
+    reaching the Euler singularity), it is split in halves and each half re-simulated, down to the diverging
+    gain sets alone, which get :data:`DIVERGED_COST` on every term (about log2(B) extra batches per diverging
+    set instead of B single runs).
     """
     g = np.atleast_2d(finite_array("gains", gains))
     x0_batch = np.broadcast_to(np.asarray(x0, dtype=float), (g.shape[0], 12)).copy()
@@ -113,8 +114,9 @@ def cost_terms(gains, reference, x0, config: GAConfig, params: QuadParams = Quad
     except (SingularityError, FloatingPointError):
         if g.shape[0] == 1:
             return np.full((1, len(COST_TERMS)), DIVERGED_COST)
-        return np.vstack([cost_terms(row, reference, x0_batch[i], config, params, limits)
-                          for i, row in enumerate(g)])
+        half = g.shape[0] // 2
+        return np.vstack([cost_terms(g[:half], reference, x0_batch[:half], config, params, limits),
+                          cost_terms(g[half:], reference, x0_batch[half:], config, params, limits)])
 
 
 def _simulate_costs(g, reference, x0_batch, config, params, limits) -> np.ndarray:
