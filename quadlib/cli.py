@@ -76,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
     if args.command == "bench":
+        _show_library_messages(sys.stdout)               # the benchmark's report
         if args.only == "study":
             from quadlib.reproduction.bench import study_main
 
@@ -96,9 +97,21 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def _show_library_messages(stream) -> None:
+    """Show the library's INFO messages (it logs, it does not print) on ``stream``, once."""
+    import logging
+
+    logger = logging.getLogger("quadlib")
+    if not any(getattr(h, "quadlib_cli", False) for h in logger.handlers):
+        handler = logging.StreamHandler(stream)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        handler.quadlib_cli = True
+        logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+
+
 def _study(args) -> int:
     """``quadlib study``: 0 when every run of the design is stored (failed runs are rows too), 1 otherwise."""
-    import logging
 
     from quadlib.simulation.studies import STUDIES, get_study, run_study
     from quadlib.simulation.studies.engine import CONNECT_TIMEOUT_S
@@ -109,13 +122,7 @@ def _study(args) -> int:
         if not args.list:
             print("error: name a study (above), e.g. python -m quadlib study formation --quick", file=sys.stderr)
         return 0 if args.list else 2
-    logger = logging.getLogger("quadlib")                # the study's progress messages, on stderr, once
-    if not any(getattr(h, "quadlib_cli", False) for h in logger.handlers):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        handler.quadlib_cli = True
-        logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
+    _show_library_messages(sys.stderr)                   # the study's progress messages
     try:
         report = run_study(get_study(args.name, quick=args.quick), args.output, scheduler=args.scheduler,
                            n_workers=args.workers,

@@ -27,6 +27,7 @@ machine- and load-dependent; the ratios are the point.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import platform
 import resource
@@ -65,6 +66,9 @@ STUDY_TARGET_SPEEDUP = 1.8
 #: Targets of the issue (ratios against IPOPT measured in the same process, N = 100).
 TARGETS = {"fatrop_speedup": 3.0, "rti_speedup": 10.0, "rti_speedup_stretch": 20.0, "rti_rms_m": 0.01,
            "exact_speedup": 7.0, "first_control_diff": 1e-5, "formation_rtf": 5.0, "formation_rtf_stretch": 10.0}
+
+#: The benchmark's terminal report (the command line shows INFO messages of the 'quadlib' logger).
+log = logging.getLogger(__name__)
 
 
 def _settings(spec: str, horizon: int, **kw) -> NMPCSettings:
@@ -282,13 +286,13 @@ def _print_study(res: dict) -> None:
     st = res.get("study", {})
     if "speedup" in st:
         load = st["load_average_start"][0], st["load_average_end"][0]
-        print(f"\n(e) study throughput, {st['n_runs']} formation runs: serial {st['serial_runs_per_s']:.3f} runs/s, "
+        log.info(f"\n(e) study throughput, {st['n_runs']} formation runs: serial {st['serial_runs_per_s']:.3f} runs/s, "
               f"LocalCluster({st['workers']}) {st['dask_runs_per_s']:.3f} runs/s = {st['speedup']:.2f}x "
               f"(target {st['target_speedup']}x: {'MET' if st['target_met'] else 'not met'}), identical rows "
               f"{st['identical_rows']}, cores used {st['serial_cores_used']:.2f} vs {st['dask_cores_used']:.2f}, "
               f"load {load[0]:.2f} -> {load[1]:.2f}")
     elif "error" in st:
-        print(f"\nsection study FAILED: {st['error']}")
+        log.info(f"\nsection study FAILED: {st['error']}")
 
 
 def study_main(quick: bool = False, output: Path | None = None) -> int:
@@ -302,7 +306,7 @@ def study_main(quick: bool = False, output: Path | None = None) -> int:
     res["study"]["mode"] = "quick" if quick else "full"
     write_json_atomic(res, path)
     _print_study(res)
-    print(f"\nwrote {path}")
+    log.info(f"\nwrote {path}")
     return 0 if ok else 1
 
 
@@ -418,52 +422,52 @@ def _section(results: dict, name: str, fn, *args, **kw) -> bool:
 
 
 def _print_tables(res: dict) -> None:
-    print(f"\n== quadlib bench ({res['mode']}) -- casadi {res['machine']['casadi']}, "
+    log.info(f"\n== quadlib bench ({res['mode']}) -- casadi {res['machine']['casadi']}, "
           f"{res['machine']['usable_cpus']} CPUs, load {res['machine']['load_average_start'][0]:.2f}")
     s = res.get("single", {})
     if "backends" in s:
         sc = s["scenario"]
-        print(f"\n(a) chapter-4 closed loop, N = {sc['horizon']}, {sc['steps']} periods of {sc['dt_s'] * 1e3:.0f} ms")
-        print(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'max':>8s} {'iters':>6s} {'fail':>4s} "
+        log.info(f"\n(a) chapter-4 closed loop, N = {sc['horizon']}, {sc['steps']} periods of {sc['dt_s'] * 1e3:.0f} ms")
+        log.info(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'max':>8s} {'iters':>6s} {'fail':>4s} "
               f"{'rms dp [m]':>10s} {'du0':>8s} {'speed-up':>8s}  [ms]")
         for b, r in s["backends"].items():
-            print(f"{b:10s} {r['median_ms']:8.3f} {r['p95_ms']:8.3f} {r['max_ms']:8.3f} {r['mean_iterations']:6.2f} "
+            log.info(f"{b:10s} {r['median_ms']:8.3f} {r['p95_ms']:8.3f} {r['max_ms']:8.3f} {r['mean_iterations']:6.2f} "
                   f"{r['failures']:4d} {r['rms_position_diff_vs_ipopt_m']:10.1e} "
                   f"{r['first_control_diff_vs_ipopt']:8.1e} {r['speedup_vs_ipopt']:7.1f}x")
     f = res.get("formation", {})
     if "backends" in f:
-        print(f"\n(b) 3-quadrotor EKF + NMPC formation, {f['scenario']['t_final_s']:g} s simulated, "
+        log.info(f"\n(b) 3-quadrotor EKF + NMPC formation, {f['scenario']['t_final_s']:g} s simulated, "
               f"N = {f['scenario']['horizon']}")
-        print(f"{'backend':10s} {'wall [s]':>9s} {'RTF':>7s} {'step [ms]':>9s} {'solve med':>9s} {'NMPC %':>7s} "
+        log.info(f"{'backend':10s} {'wall [s]':>9s} {'RTF':>7s} {'step [ms]':>9s} {'solve med':>9s} {'NMPC %':>7s} "
               f"{'fail':>4s}")
         for b, r in f["backends"].items():
-            print(f"{b:10s} {r['wall_s']:9.2f} {r['real_time_factor']:6.2f}x {r['step_ms']:9.2f} "
+            log.info(f"{b:10s} {r['wall_s']:9.2f} {r['real_time_factor']:6.2f}x {r['step_ms']:9.2f} "
                   f"{r['median_solve_ms']:9.3f} {100 * r['nmpc_share']:6.1f}% {r['failures']:4d}")
     g = res.get("ga", {})
     if "stable" in g:
-        print(f"\n(c) GA population evaluation ({g['population']} gain sets, {g['t_final_s']:g} s closed loops)")
+        log.info(f"\n(c) GA population evaluation ({g['population']} gain sets, {g['t_final_s']:g} s closed loops)")
         for name in ("stable", "box_uniform"):
             r = g[name]
-            print(f"  {name:12s} batched {r['batched_simulations_per_s']:7.1f} sims/s, one at a time "
+            log.info(f"  {name:12s} batched {r['batched_simulations_per_s']:7.1f} sims/s, one at a time "
                   f"{r['single_simulations_per_s']:6.1f} sims/s ({r['batch_speedup']:.1f}x), "
                   f"diverged {r['diverged']}")
     lr = res.get("long_run", {})
     if "wall_s" in lr:
-        print(f"\n(d) long PD formation run, {lr['t_final_s']:g} s: finite={lr['finite']}, "
+        log.info(f"\n(d) long PD formation run, {lr['t_final_s']:g} s: finite={lr['finite']}, "
               f"wall {lr['wall_s']:.1f} s, max formation error {lr['max_formation_error_second_half_m']:.3f} m "
               f"(2nd half), RSS {lr['rss_before_mb']:.0f} -> {lr['rss_after_mb']:.0f} MB "
               f"(result arrays {lr['result_arrays_mb']:.0f} MB)")
     elif "skipped" in lr:
-        print(f"\n(d) long run: skipped ({lr['skipped']})")
+        log.info(f"\n(d) long run: skipped ({lr['skipped']})")
     for name in ("single", "formation", "ga", "long_run"):
         if "error" in res.get(name, {}):
-            print(f"\nsection {name} FAILED: {res[name]['error']}")
+            log.info(f"\nsection {name} FAILED: {res[name]['error']}")
     if res.get("targets"):
-        print("\ntargets" + (" (quick mode: not the target configuration)" if res["mode"] == "quick" else ""))
+        log.info("\ntargets" + (" (quick mode: not the target configuration)" if res["mode"] == "quick" else ""))
         for name, t in res["targets"].items():
             extra = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                               for k, v in t.items() if k != "met")
-            print(f"  {'MET ' if t['met'] else 'not '} {name}: {extra}")
+            log.info(f"  {'MET ' if t['met'] else 'not '} {name}: {extra}")
 
 
 def write_json_atomic(obj: dict, path: Path) -> Path:
@@ -500,7 +504,7 @@ def main(quick: bool = False, output: Path | None = None) -> int:
     path = write_json_atomic(res, Path(output) if output is not None else RESULTS_DIR / "bench.json")
     _print_tables(res)
     _print_study(res)
-    print(f"\nwrote {path}")
+    log.info(f"\nwrote {path}")
     return 0 if ok else 1
 
 
@@ -520,10 +524,10 @@ def main_ga(quick: bool = False, output: Path | None = None, seeds: int = 5) -> 
     res["mode"] = "quick" if quick else "full"
     res["wall_time_s"] = time.perf_counter() - t0
     path = write_json_atomic(res, Path(output) if output is not None else RESULTS_DIR / "ga_comparison.json")
-    print(f"Table 4.3 gains under the same cost: J_G = {res['thesis_gains_JG']:.4f}; "
+    log.info(f"Table 4.3 gains under the same cost: J_G = {res['thesis_gains_JG']:.4f}; "
           f"budget {res['budget_evaluations']} evaluations, seeds {res['seeds']}")
     for method, m in res["methods"].items():
-        print(f"  {method:8s} J_G mean {m['mean']:.4f} +- {m['std']:.4f} (min {m['min']:.4f}, max {m['max']:.4f}), "
+        log.info(f"  {method:8s} J_G mean {m['mean']:.4f} +- {m['std']:.4f} (min {m['min']:.4f}, max {m['max']:.4f}), "
               f"{m['n_beating_thesis_gains']}/{len(m['final_JG'])} seeds at or below Table 4.3")
-    print(f"best: {res['best_method']}\nwrote {path}")
+    log.info(f"best: {res['best_method']}\nwrote {path}")
     return 0
