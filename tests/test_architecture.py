@@ -71,7 +71,8 @@ def test_backend_names_are_compared_only_in_the_registry():
 
     from quadlib.control.nmpc import BACKENDS
 
-    pattern = re.compile(r"""(==|!=)\s*["'](%s)["']|["'](%s)["']\s*(==|!=)""" % ("|".join(BACKENDS), "|".join(BACKENDS)))
+    names = "|".join(BACKENDS)
+    pattern = re.compile(r"""(==|!=)\s*["'](%s)["']|["'](%s)["']\s*(==|!=)""" % (names, names))
     offenders = [f"{p.relative_to(PACKAGE_DIR)}:{i}" for p in _modules()
                  for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if pattern.search(line)]
     assert not offenders, f"backend names compared outside the registry: {offenders}"

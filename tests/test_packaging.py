@@ -85,5 +85,6 @@ def test_the_lock_is_complete_for_this_interpreter():
     installed = {canonicalize_name(d.metadata["Name"]): d.version for d in distributions()}
     unpinned = sorted(f"{n}=={v}" for n, v in installed.items() if n not in lock and n not in ("quadlib", "pip"))
     assert not unpinned, f"installed but not pinned in requirements.txt: {unpinned}"
-    wrong = sorted(f"{n}: {installed[n]} installed, {v} pinned" for n, v in lock.items() if installed.get(n) not in (None, v))
+    wrong = sorted(f"{n}: {installed[n]} installed, {v} pinned" for n, v in lock.items()
+                   if installed.get(n) not in (None, v))
     assert not wrong, f"installed versions differ from the lock: {wrong}"

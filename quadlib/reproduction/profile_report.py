@@ -76,7 +76,8 @@ def profiles_markdown(evidence: dict, ga_comparison: dict | None = None) -> str:
     w2 = evidence.get("w2_from_min_JG_1_2821")
     if w2:
         out += ["", "### The GA weight w2 inferred from J_G = 1.2821 of the Table 4.3 gains (the one fitted value)",
-                "", markdown_table(["Cost", "w2"], [[k, v if isinstance(v, str) else fmt(v, 5)] for k, v in w2.items()])]
+                "", markdown_table(["Cost", "w2"],
+                                   [[k, v if isinstance(v, str) else fmt(v, 5)] for k, v in w2.items()])]
     if ga_comparison:
         methods = ga_comparison["methods"]
         out += ["", f"### Tuners at the thesis's budget ({ga_comparison['budget_evaluations']} evaluations, "

@@ -7,8 +7,8 @@ Layout of a store folder::
     series/part-00001-<id>.parquet  time series of the same runs (long format: run_id + the kind's series
                                     columns), only when the study keeps series
 
-Every partition file is written to a temporary file in its own folder and moved into place with
-``os.replace`` (mode 0644), the series partition before the rows partition of the same name: a partition
+Every partition file is written by quadlib.core.io.atomic_write (a temporary file in its own folder moved into
+place with ``os.replace``, mode 0644), the series partition before the rows partition of the same name: a partition
 exists whole or not at all, and a rows partition is the commit of its runs.  Opening a store removes what an
 interrupted writer can leave behind (temporary files, series partitions without their rows partition), so
 an interrupted study leaves a consistent store and a rerun continues with the runs not stored yet.
@@ -22,15 +22,14 @@ from __future__ import annotations
 import fcntl
 import json
 import logging
-import os
-import tempfile
 import uuid
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterable
+from typing import Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from quadlib.core.io import atomic_write
 from quadlib.simulation.studies.design import StudyDefinition
 from quadlib.simulation.studies.kinds import RunRecord
 
@@ -44,28 +43,10 @@ LOCK = ".lock"
 STORE_FORMAT = "quadlib-study/1"
 #: Schema-metadata key of every partition holding the definition hash.
 HASH_KEY = b"quadlib.study.definition_hash"
-FILE_MODE = 0o644
 
 
 class StoreMismatchError(ValueError):
     """The folder holds a store of another study definition (or is no study store at all)."""
-
-
-def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> Path:
-    """Write ``path`` through ``write(fh)`` into a temporary file of the same folder, fsync, chmod 0644,
-    ``os.replace``: readers see the old file or the whole new one."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _arrow_type(name: str) -> pa.DataType:
@@ -114,7 +95,7 @@ class StudyStore:
                 d = definition
                 text = json.dumps({"format": STORE_FORMAT, "definition_hash": d.definition_hash,
                                    "definition": d.describe(), "columns": d.kind.columns()}, indent=2) + "\n"
-                _atomic_write(path / SIDECAR, lambda fh: fh.write(text.encode()))
+                atomic_write(path / SIDECAR, lambda fh: fh.write(text.encode()))
             for sub in (ROWS, SERIES):
                 (path / sub).mkdir(exist_ok=True)
             store._clean()
@@ -164,9 +145,9 @@ class StudyStore:
             for c in names:
                 columns[c] = pa.concat_arrays([pa.array(r.series[c], type=pa.float64()) for r in series])
             table = pa.table(columns, schema=self.series_schema)
-            _atomic_write(self.path / SERIES / name, lambda fh: pq.write_table(table, fh))
+            atomic_write(self.path / SERIES / name, lambda fh: pq.write_table(table, fh))
         rows = pa.Table.from_pylist([r.row for r in records], schema=self.schema)
-        return _atomic_write(self.path / ROWS / name, lambda fh: pq.write_table(rows, fh))
+        return atomic_write(self.path / ROWS / name, lambda fh: pq.write_table(rows, fh))
 
 
 def check_store(path: str | Path, definition: StudyDefinition) -> bool:
