@@ -397,3 +397,18 @@ def test_a_level_given_as_a_bare_value_or_a_bad_name_is_refused():
     with pytest.raises(ValueError, match="StudyDefinition.name must be"):
         StudyDefinition("../elsewhere", "formation", {})
 
+
+
+def test_the_autogroup_probe_survives_a_missing_or_empty_proc_file(tmp_path):
+    from quadlib.simulation.studies.throughput import _autogroup
+
+    assert _autogroup(tmp_path) is None                                     # no /proc files at all
+    (tmp_path / "sys/kernel").mkdir(parents=True)
+    (tmp_path / "self").mkdir()
+    (tmp_path / "sys/kernel/sched_autogroup_enabled").write_text("0\n")
+    assert _autogroup(tmp_path) == "disabled"
+    (tmp_path / "sys/kernel/sched_autogroup_enabled").write_text("1\n")
+    (tmp_path / "self/autogroup").write_text("")                            # seen on the CI machine
+    assert _autogroup(tmp_path) is None
+    (tmp_path / "self/autogroup").write_text("/autogroup-463 nice 0\n")
+    assert _autogroup(tmp_path) == "/autogroup-463"

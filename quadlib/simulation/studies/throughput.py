@@ -93,11 +93,12 @@ def measure_throughput(definition: StudyDefinition, warm_up: StudyDefinition | N
             "sched_autogroup": _autogroup()}
 
 
-def _autogroup() -> str | None:
+def _autogroup(proc: Path = Path("/proc")) -> str | None:
     """Whether Linux shares the CPU between sessions (autogroups) rather than processes: then processes of
-    other sessions bound what extra worker processes can gain (``None`` where the file is missing)."""
+    other sessions bound what extra worker processes can gain (``None`` where the file is missing or empty)."""
     try:
-        enabled = Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
-        return Path("/proc/self/autogroup").read_text().split()[0] if enabled else "disabled"
+        enabled = (proc / "sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+        group = (proc / "self/autogroup").read_text().split() if enabled else ["disabled"]
     except OSError:
         return None
+    return group[0] if group else None          # some kernels (containers) give an empty file
