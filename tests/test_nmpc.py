@@ -10,6 +10,7 @@ import pytest
 
 from quadlib.control.nmpc import (
     BACKENDS,
+    BackendResult,
     NMPC,
     Q_TABLE_4_4,
     NMPCController,
@@ -67,12 +68,20 @@ def test_defaults_are_table_4_4():
 
 def test_layout_sizes_and_stagewise_order(nmpc_short):
     lay, N = nmpc_short.layout, N_SHORT
-    assert lay.n_w == N_INPUTS * N + N_STATES * (N + 1)          # dimension of W, section 4.3.4
-    assert lay.n_g == N_STATES * (N + 1) and lay.n_p == N_STATES * (N + 2)
-    # stage-wise [X0, U0, X1, U1, ..., XN]: every index used once, stages contiguous and increasing
-    all_idx = np.sort(np.concatenate([lay.x.ravel(), lay.u.ravel()]))
+    assert lay.n_w_thesis == N_INPUTS * N + N_STATES * (N + 1)   # dimension of W, section 4.3.4
+    assert lay.n_w == lay.n_w_thesis + 2 * N                      # + the slacks of the soft tilt bounds (4.62)
+    assert lay.n_g_equality == N_STATES * (N + 1) and lay.n_g == lay.n_g_equality + 4 * N
+    assert lay.n_p == N_STATES * (N + 2)
+    # stage-wise [X0, U0, S0, X1, U1, S1, ..., XN]: every index used once, stages contiguous and increasing
+    all_idx = np.sort(np.concatenate([lay.x.ravel(), lay.u.ravel(), lay.s.ravel()]))
     assert np.array_equal(all_idx, np.arange(lay.n_w))
-    assert np.all(lay.u[:, 0] == lay.x[:-1, -1] + 1) and np.all(lay.x[1:, 0] == lay.u[:, -1] + 1)
+    assert np.all(lay.u[:, 0] == lay.x[:-1, -1] + 1) and np.all(lay.s[:, 0] == lay.u[:, -1] + 1)
+    assert np.all(lay.x[1:, 0] == lay.s[:, -1] + 1)
+    # g per stage: the gap to the next stage, then the stage's path rows (stage 0: init, then tilt)
+    all_rows = np.sort(np.concatenate([lay.g_init, lay.g_gap.ravel(), lay.g_tilt.ravel()]))
+    assert np.array_equal(all_rows, np.arange(lay.n_g))
+    assert np.all(lay.g_init == lay.g_gap[0, -1] + 1 + np.arange(N_STATES)) and lay.g_tilt[0, 0] == lay.g_init[-1] + 1
+    assert np.all(lay.g_tilt[1:, 0] == lay.g_gap[1:, -1] + 1) and np.all(lay.g_gap[1:, 0] == lay.g_tilt[:-1, -1] + 1)
     assert nmpc_short.ocp.lbw.shape == (lay.n_w,) and nmpc_short.ocp.lbg.shape == (lay.n_g,)
 
 
@@ -135,7 +144,7 @@ def test_closed_loop_respects_input_bounds_and_records_predictions(reference):
     assert np.all(res.u >= LIM.u_min) and np.all(res.u <= LIM.u_max)
     assert res.info["prediction"].shape == (K, N_SHORT + 1, N_STATES) and len(ctrl.predictions) == K
     assert np.all(res.info["success"]) and not np.any(res.info["fallback"])
-    assert res.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+    assert res.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0, "nmpc_tilt_violations": 0}
     # the prediction starts at the state fed back, and the applied input is the plan's first control
     assert np.allclose(res.info["prediction"][:, 0], res.x[:-1], atol=1e-6)
     ctrl.reset()
@@ -345,35 +354,49 @@ def test_nmpc_beats_cascade_pd_on_x_y_and_shows_the_thrust_penalty_offset_on_z(r
 # --- failures -------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("backend", ["ipopt", "rti", "sqp"])
-def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(reference, backend):
+def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(reference, backend, monkeypatch):
+    """With the soft tilt bounds (4.62) no feedback state makes the NLP infeasible any more (before, theta = 1
+    rad with q = 10 rad/s did); so the backend's failure is forced here, and the core's fallback -- the same
+    for every backend -- is what is tested.  Genuine failures: test_max_iter_failure_..., the IPOPT backup."""
     nmpc = NMPC(NMPCSettings(horizon=N_SHORT, backend=backend))
     x0 = x0_chapter4()
     good = nmpc.solve(x0, ref_horizon(reference, 0.0, N_SHORT))
     assert good.success
-    # infeasible problem: with Euler (4.47) theta_1 = theta_0 + T q_0 > tilt_ref_max whatever U_0 is
-    bad_x = x0.copy()
-    bad_x[State.THETA], bad_x[State.Q] = 1.0, 10.0
-    sol = nmpc.solve(bad_x, ref_horizon(reference, DT, N_SHORT))
+    with monkeypatch.context() as m:
+        m.setattr(nmpc.backend, "solve", lambda p, x, warm: BackendResult(False, "forced failure", 7, None))
+        sol = nmpc.solve(x0, ref_horizon(reference, DT, N_SHORT))
     assert not sol.success and sol.fallback and np.all(np.isfinite(sol.u))
+    assert sol.status == "forced failure" and sol.iterations == 7
     assert np.allclose(sol.u, np.clip(good.U[1], LIM.u_min, LIM.u_max))       # shifted plan, (4.59)
     assert np.allclose(sol.X[:-1], good.X[1:]) and np.allclose(sol.X[-1], good.X[-1])
-    assert nmpc.counters == {"nmpc_failures": 1, "nmpc_fallbacks": 1}
+    assert nmpc.counters == {"nmpc_failures": 1, "nmpc_fallbacks": 1, "nmpc_tilt_violations": 0}
     # a non-finite feedback state (e.g. a diverged estimator) is a failure too, and walks the plan on
     sol2 = nmpc.solve(np.full(N_STATES, np.nan), ref_horizon(reference, 2 * DT, N_SHORT))
     assert sol2.fallback and np.allclose(sol2.u, np.clip(good.U[2], LIM.u_min, LIM.u_max))
     assert sol2.status == "non-finite feedback state"
-    assert nmpc.counters == {"nmpc_failures": 2, "nmpc_fallbacks": 2}
+    # so is one outside the states the NMPC solves for (a solver may never return from there)
+    far = x0.copy()
+    far[State.X] = 1e5
+    sol3 = nmpc.solve(far, ref_horizon(reference, 3 * DT, N_SHORT))
+    assert sol3.fallback and np.allclose(sol3.u, np.clip(good.U[3], LIM.u_min, LIM.u_max))
+    assert sol3.status == "feedback state out of range: position [m] beyond 10000"
+    # a solver that raises is caught the same way
+    with monkeypatch.context() as m:
+        m.setattr(nmpc.backend, "solve", lambda p, x, warm: (_ for _ in ()).throw(RuntimeError("boom")))
+        sol4 = nmpc.solve(x0, ref_horizon(reference, 4 * DT, N_SHORT))
+    assert sol4.fallback and sol4.status == "solver exception" and sol4.detail == "boom"
+    assert nmpc.counters == {"nmpc_failures": 4, "nmpc_fallbacks": 4, "nmpc_tilt_violations": 0}
     # and it recovers as soon as the problem is solvable again
-    assert nmpc.solve(x0, ref_horizon(reference, 3 * DT, N_SHORT)).success
+    assert nmpc.solve(x0, ref_horizon(reference, 5 * DT, N_SHORT)).success
     nmpc.reset()
-    assert nmpc.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+    assert nmpc.counters == {"nmpc_failures": 0, "nmpc_fallbacks": 0, "nmpc_tilt_violations": 0}
 
 
 @pytest.mark.parametrize("backend", ["ipopt", "rti", "sqp"])
 def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(reference, backend):
     ctrl = NMPCController(NMPC(NMPCSettings(horizon=N_SHORT, max_iter=1, backend=backend)), reference)
     res = run_closed_loop(ctrl, reference, x0_chapter4(), 3 * DT, DT)
-    assert res.counters == {"nmpc_failures": 3, "nmpc_fallbacks": 3}
+    assert res.counters == {"nmpc_failures": 3, "nmpc_fallbacks": 3, "nmpc_tilt_violations": 0}
     assert not np.any(res.info["success"]) and np.all(res.info["fallback"])
     assert np.all(np.isfinite(res.u))
     assert np.allclose(res.u[0], np.clip(hover_input(QuadParams()), LIM.u_min, LIM.u_max))
@@ -382,7 +405,7 @@ def test_max_iter_failure_without_plan_applies_clipped_hover_in_closed_loop(refe
 # --- bad input ------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"horizon": 0}, r"horizon must be an integer >= 1"),
+    ({"horizon": 0}, r"horizon must be an integer >= 2"),
     ({"dt": 0.0}, r"dt must be > 0"),
     ({"dt": -0.05}, r"dt must be > 0"),
     ({"Q": (1.0,) * 11 + (-1.0,)}, r"Q must be positive semi-definite"),

@@ -37,7 +37,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc import BACKENDS, NMPC, NMPCController, NMPCSettings, jit_cache_dir
+from quadlib.control.nmpc import BACKENDS, MIN_HORIZON, NMPC, NMPCController, NMPCSettings, jit_cache_dir
 from quadlib.core.validate import positive, positive_int
 from quadlib.simulation.closed_loop import Result, run_closed_loop
 from quadlib.vehicle.model import N_STATES, State
@@ -109,7 +109,7 @@ def _solver_info(nmpc: NMPC) -> dict:
 def _order(backends) -> tuple[str, ...]:
     backends = tuple(dict.fromkeys(backends))
     for b in backends:
-        _settings(b, 1)                                   # validates the name
+        _settings(b, MIN_HORIZON)                         # validates the name
     return ("ipopt",) + tuple(b for b in backends if b != "ipopt")
 
 

@@ -25,13 +25,15 @@ from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, availa
 from quadlib.control.nmpc.backend import names as _names
 from quadlib.control.nmpc.codegen import BufferedCall, compile_function, jit_cache_dir
 from quadlib.control.nmpc.controller import NMPCController
-from quadlib.control.nmpc.core import NMPC, NMPCSolution
+from quadlib.control.nmpc.core import NMPC, STATE_RANGE, NMPCSolution, unwrap_yaw_reference
 from quadlib.control.nmpc.ocp import OCP, TILT_STATES, NLPLayout, shift_stages
 from quadlib.control.nmpc.riccati import RiccatiKernel
 from quadlib.control.nmpc.settings import (
     CONIC_QP_SOLVERS,
     INPUT_REFERENCES,
     INTEGRATORS,
+    MAX_HORIZON,
+    MIN_HORIZON,
     Q_TABLE_4_4,
     R_TABLE_4_4,
     RTI_QP_SOLVERS,
@@ -42,8 +44,8 @@ from quadlib.control.nmpc.settings import (
 #: Names of the registered solver backends (registration order; the thesis's IPOPT first).
 BACKENDS = _names()
 
-__all__ = ["BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "NMPC", "OCP", "Q_TABLE_4_4",
-           "R_TABLE_4_4", "RTI_QP_SOLVERS", "TILT_STATES", "Backend", "BackendResult", "BufferedCall",
+__all__ = ["BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "MAX_HORIZON", "MIN_HORIZON", "NMPC", "OCP", "Q_TABLE_4_4",
+           "R_TABLE_4_4", "RTI_QP_SOLVERS", "STATE_RANGE", "TILT_STATES", "Backend", "BackendResult", "BufferedCall",
            "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution", "RiccatiKernel",
            "available_backends", "available_rti_qp_solvers", "compile_function", "jit_cache_dir", "register",
-           "shift_stages"]
+           "shift_stages", "unwrap_yaw_reference"]

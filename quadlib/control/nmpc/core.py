@@ -8,7 +8,13 @@ for every backend.
 Failure handling: a failed solve (the backend reports failure, raises, or returns non-finite numbers; or
 a non-finite feedback state) never applies its result.  The controller applies the first control of the
 previous plan shifted by one step (4.58)-(4.59) (or, with no plan yet, the hover thrust clipped to the
-bounds), marks ``success=False, fallback=True`` and counts the event in :attr:`NMPC.counters`.
+bounds), marks ``success=False, fallback=True`` and counts the event in :attr:`NMPC.counters`.  With the
+soft tilt bounds (4.62) the NLP itself is always feasible; a plan that needs the slacks is applied and
+counted (``nmpc_tilt_violations``).
+
+Yaw: the yaw reference of the horizon is unwrapped onto the current yaw (:func:`unwrap_yaw_reference`)
+before it enters the NLP, so the NMPC turns the short way (from psi = pi - 0.01 towards a reference of
+-pi + 0.01 it turns 0.02 rad, not 2 pi - 0.02; from psi = 6 pi towards 0 it does not turn at all).
 """
 from __future__ import annotations
 
@@ -19,10 +25,10 @@ import numpy as np
 
 from quadlib.control.nmpc import backend as registry
 from quadlib.control.nmpc.backend import BackendResult, Iterate
-from quadlib.control.nmpc.ocp import OCP
+from quadlib.control.nmpc.ocp import OCP, TILT_VIOLATION_TOL
 from quadlib.control.nmpc.settings import NMPCSettings
 from quadlib.core.validate import finite_array
-from quadlib.vehicle.model import N_STATES
+from quadlib.vehicle.model import N_STATES, THETA_SINGULAR, State
 from quadlib.vehicle.params import InputLimits, QuadParams
 
 
@@ -47,6 +53,8 @@ class NMPCSolution:
     qp_iterations : RTI/SQP only: QP solves summed over the SQP steps (Riccati solves of the active-set
         loop, or the general QP solver's iterations)
     detail : what the fallback did, or the exception message (empty for a normal solve)
+    tilt_violation : largest |phi|, |theta| of the plan's X_1..X_N beyond tilt_ref_max [rad] (the soft
+        bounds (4.62) at work; 0 when they hold)
     """
 
     u: np.ndarray
@@ -60,6 +68,35 @@ class NMPCSolution:
     fallback: bool = False
     qp_iterations: int | None = None
     detail: str = ""
+    tilt_violation: float = 0.0
+
+
+#: The states the NMPC solves for (its validated range): beyond these magnitudes a feedback state is
+#: treated like a non-finite one (counted failure, fallback) and a reference is rejected.  The solvers
+#: themselves are not safe there (measured: FATROP never returns from a 100 km position error).
+STATE_RANGE = {"position [m]": ((State.X, State.Y, State.Z), 1e4),
+               "velocity [m/s]": ((State.XDOT, State.YDOT, State.ZDOT), 1e2),
+               "roll [rad]": ((State.PHI,), np.pi),
+               "pitch [rad] (the Euler singularity of (3.20))": ((State.THETA,), THETA_SINGULAR),
+               "yaw [rad]": ((State.PSI,), 1e6),
+               "body rates [rad/s]": ((State.P, State.Q, State.R), 1e2)}
+
+
+def out_of_range(x: np.ndarray) -> str:
+    """Which part of the state(s) ``x`` (..., 12) lies outside :data:`STATE_RANGE` ('' if none)."""
+    for what, (idx, limit) in STATE_RANGE.items():
+        if np.any(np.abs(np.asarray(x)[..., list(idx)]) >= limit):
+            return f"{what} beyond {limit:g}"
+    return ""
+
+
+def unwrap_yaw_reference(x_ref: np.ndarray, psi: float) -> np.ndarray:
+    """``x_ref`` (N+1, 12) with its yaw made continuous along the horizon and moved by a multiple of 2 pi to
+    within pi of the current yaw ``psi`` [rad] (same headings, the shortest turn)."""
+    out = np.array(x_ref, dtype=float, copy=True)
+    yaw = np.unwrap(out[:, State.PSI])
+    out[:, State.PSI] = yaw + 2 * np.pi * np.round((psi - yaw[0]) / (2 * np.pi))
+    return out
 
 
 class NMPC:
@@ -86,7 +123,7 @@ class NMPC:
         self.layout = self.ocp.layout
         self.f_d = self.ocp.f_d
         self.backend = registry.backend_class(settings.backend)(self.ocp, settings)
-        self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0}
+        self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0, "nmpc_tilt_violations": 0}
         self.reset()
 
     def reset(self) -> None:
@@ -116,8 +153,10 @@ class NMPC:
     def solve(self, x0, x_ref) -> NMPCSolution:
         """Solve the NLP (4.53) for feedback state ``x0`` (12,) and reference ``x_ref`` (N+1, 12).
 
-        ``x_ref`` row j is X^ref(k+j) of (4.38).  A non-finite ``x0`` is treated as a solver failure
-        (fallback, counted); a wrongly shaped or non-finite reference raises ``ValueError``.  The reported
+        ``x_ref`` row j is X^ref(k+j) of (4.38); its yaw is unwrapped onto the current yaw
+        (:func:`unwrap_yaw_reference`).  A non-finite ``x0``, or one outside :data:`STATE_RANGE`, is
+        treated as a solver failure (fallback, counted); a wrongly shaped, non-finite or out-of-range
+        reference raises ``ValueError``.  The reported
         ``solve_time`` is the wall time of this whole call (checks, warm start, solver, result), the same
         measure for every backend.
         """
@@ -130,10 +169,15 @@ class NMPC:
         if x_ref.shape != (N + 1, N_STATES):
             raise ValueError(f"x_ref must have shape (N+1, 12) = ({N + 1}, {N_STATES}) (reference matrix R_X(k) "
                              f"of (4.38), rows = time), got shape {x_ref.shape}")
+        if bad := out_of_range(x_ref):
+            raise ValueError(f"x_ref must lie within the NMPC's state range (STATE_RANGE): {bad}")
         shifted = None if self.iterate is None else self.ocp.shift(self.iterate)
         if not np.all(np.isfinite(x0)):
             return self._fallback(shifted, x0, BackendResult(False, "non-finite feedback state", 0, None), t_start)
-        p = self.ocp.parameter_vector(x0, x_ref)
+        if bad := out_of_range(x0):
+            return self._fallback(shifted, x0, BackendResult(False, f"feedback state out of range: {bad}", 0, None),
+                                  t_start)
+        p = self.ocp.parameter_vector(x0, unwrap_yaw_reference(x_ref, x0[State.PSI]))
         try:
             res = self.backend.solve(p, x0, shifted if self.settings.warm_start else None)
         except RuntimeError as exc:  # a backend should catch its solver's errors; this is the safety net
@@ -143,7 +187,10 @@ class NMPC:
         if not (res.success and _finite(it) and np.isfinite(cost)):
             return self._fallback(shifted, x0, res, t_start)
         self.iterate = it
-        return self._solution(it.w, True, res, t_start, cost)
+        sol = self._solution(it.w, True, res, t_start, cost)
+        if sol.tilt_violation > TILT_VIOLATION_TOL:
+            self.counters["nmpc_tilt_violations"] += 1
+        return sol
 
     def _solution(self, w: np.ndarray, success: bool, res: BackendResult, t_start: float, cost: float,
                   fallback: bool = False) -> NMPCSolution:
@@ -151,7 +198,7 @@ class NMPC:
         u = np.clip(U[0], self.limits.u_min, self.limits.u_max)  # IPOPT may relax bounds by ~1e-8
         return NMPCSolution(u=u, U=U, X=X, success=success, status=res.status, iterations=res.iterations,
                             solve_time=time.perf_counter() - t_start, cost=cost, fallback=fallback,
-                            qp_iterations=res.qp_iterations)
+                            qp_iterations=res.qp_iterations, tilt_violation=self.ocp.tilt_violation(w))
 
     def _fallback(self, shifted: Iterate | None, x0: np.ndarray, res: BackendResult,
                   t_start: float) -> NMPCSolution:

@@ -28,9 +28,7 @@ class MeritFunction:
     def __init__(self, ocp: OCP, jit: bool) -> None:
         lay = ocp.layout
         W, Pp, DW = ca.MX.sym("w", lay.n_w), ca.MX.sym("p", lay.n_p), ca.MX.sym("dw", lay.n_w)
-        objective = ca.Function("f", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["f"]])
-        J = objective(W, Pp)
-        G = ocp.constraint_function(W, Pp)
+        J, G = ocp.objective(W, Pp), ocp.constraints(W, Pp)          # mapped over the stages: compact code
         violation = ca.sum1(ca.fmax(ca.DM(ocp.lbg) - G, 0) + ca.fmax(G - ca.DM(ocp.ubg), 0))
         fn = ca.Function("nmpc_merit", [W, Pp, DW], [ca.vertcat(J, violation, ca.jtimes(J, W, DW))])
         self.function, self.how = compile_function(fn) if jit else (fn, "vm: jit=False")

@@ -1,25 +1,40 @@
 """The multiple-shooting optimal control problem of thesis section 4.3, written once for every backend.
 
-The NLP (4.53)/(4.54) solved every control period k:
+The NLP (4.53)/(4.54) solved every control period k, with the tilt bounds (4.62) made soft:
 
-    minimise    J_N = sum_{j=0}^{N-1} ||X_j - Xref_j||_Q^2 + ||U_j||_R^2          (4.40)-(4.42)
+    minimise    J_N + sum_j (S_phi,j + S_theta,j)                                  (4.40)-(4.42) + penalty
+                J_N = sum_{j=0}^{N-1} ||X_j - Xref_j||_Q^2 + ||U_j||_R^2
     subject to  X_0 - X(k) = 0                                                     (4.49), first row
                 X_{j+1} - f(X_j, U_j) = 0,   j = 0..N-1                            (4.48)/(4.60)
                 U_min <= U_j <= U_max,       j = 0..N-1                            (4.61)
-                |phi_j|, |theta_j| <= tilt_ref_max,  j = 1..N                      (4.62)
+                |phi_{j+1}| <= tilt_ref_max + S_phi,j / rho,
+                |theta_{j+1}| <= tilt_ref_max + S_theta,j / rho,   S_j >= 0,  j = 0..N-1   (4.62), soft
 
 with f the explicit-Euler discretisation (4.47) of the model (3.30) (or RK4, optional), taken from
 :func:`quadlib.vehicle.model.discrete_dynamics`: the NMPC never re-derives the equations.
 
+Soft tilt bounds (as acados' and do-mpc's soft constraints): a tilt may exceed the bound by s = S / rho,
+at the exact (L1) penalty rho s = S in the cost, rho = ``NMPCSettings.tilt_penalty`` [1/rad].  (The slack
+variables S are the penalty itself, so the cost's gradient in them is 1 and the solvers' gradient-based
+scaling of the cost is unchanged; with S = rho s and rho = 1e4 IPOPT scaled the whole cost by 1e-2.)  Whenever the hard problem is feasible and rho exceeds
+its tilt multipliers, the soft problem has the same solution (s = 0); when it is not (a feedback tilt
+beyond the bound, e.g. theta = 1.5 rad, makes |theta_1| > tilt_ref_max whatever U_0 is), the NLP stays
+feasible and its solution brings the tilt back within the bound as fast as the inputs allow.  The
+violation of a plan is reported (``NMPCSolution.tilt_violation``) and counted.
+
 Layout (built once, as CasADi SX, and checked against its own index maps, :class:`NLPLayout`):
 
-* decision vector ``w = [X_0, U_0, X_1, U_1, ..., X_{N-1}, U_{N-1}, X_N]`` (stage-wise).  This is a
-  permutation of the W of (4.44)/(4.56) (which lists all U first, then all X); the stage-wise order is the
-  one FATROP and HPIPM need to see the optimal-control structure.  ``dim w = 4N + 12(N+1)`` as in 4.3.4.
-* constraints ``g = [gap_0, init, gap_1, ..., gap_{N-1}]`` with ``gap_j = X_{j+1} - f(X_j, U_j)`` and
-  ``init = X_0 - X(k)``: the rows of G_2 in (4.49)/(4.60), permuted so that each stage reads
-  "dynamics to the next stage, then this stage's path constraints" (the block form FATROP/HPIPM accept).
-  The sign convention ``x_{k+1} - f(x_k, u_k)`` is the one FATROP requires (+I on X_{j+1}).
+* decision vector ``w = [X_0, U_0, S_0, X_1, U_1, S_1, ..., X_{N-1}, U_{N-1}, S_{N-1}, X_N]``
+  (stage-wise; S_j = (S_phi, S_theta) softens the tilt of X_{j+1}).  Without the slacks this is a
+  permutation of the W of (4.44)/(4.56) (which lists all U first, then all X); the stage-wise order is
+  the one FATROP and HPIPM need to see the optimal-control structure.  ``dim W = 4N + 12(N+1)`` as in
+  4.3.4, plus 2N slacks.
+* constraints ``g = [gap_0, init, tilt_0, gap_1, tilt_1, ..., gap_{N-1}, tilt_{N-1}]`` with
+  ``gap_j = X_{j+1} - f(X_j, U_j)``, ``init = X_0 - X(k)`` (the rows of G_2 in (4.49)/(4.60)) and
+  ``tilt_j = [phi, theta] -+ S_j / rho`` of f(X_j, U_j) (= X_{j+1}),
+  so that each stage reads "dynamics to the next stage, then this stage's path constraints", functions of
+  the stage's own variables only (the block form FATROP/HPIPM accept).  The sign convention
+  ``x_{k+1} - f(x_k, u_k)`` is the one FATROP requires (+I on X_{j+1}).
 * parameter ``p = [X(k) (12), Xref_0 (12), ..., Xref_N (12)]``: the measured/estimated state and the
   reference matrix R_X(k) of (4.38), one vector so that every solver is built once.
 
@@ -32,9 +47,8 @@ Choices where the thesis is silent or inconsistent:
   compensates by staying above the altitude ramp early on: the closed loop settles at a small constant
   altitude offset above the reference.  ``NMPCSettings.input_reference='hover'`` penalises U - U_hover
   instead, which removes the offset.
-* (4.51) bounds X_U(k+j) for j in [0, N].  X_0 is pinned to the feedback state by (4.49); bounding it as
-  well only makes the NLP infeasible whenever a (noisy, estimated) feedback tilt exceeds the bound, so the
-  tilt bounds are applied to X_1..X_N.
+* (4.51) bounds X_U(k+j) for j in [0, N].  X_0 is pinned to the feedback state by (4.49), so the tilt
+  bounds are applied to X_1..X_N (and made soft, see above: the thesis's bounds are hard).
 """
 from __future__ import annotations
 
@@ -51,6 +65,10 @@ from quadlib.vehicle.params import InputLimits, QuadParams
 
 #: Bounded (tilt) states of (4.62).
 TILT_STATES = (State.PHI, State.THETA)
+#: Slack variables per stage (one per tilt state).
+N_SLACKS = len(TILT_STATES)
+#: A plan whose |phi| or |theta| exceeds tilt_ref_max by more than this [rad] counts as a tilt violation.
+TILT_VIOLATION_TOL = 1e-6
 #: Primal / dual tolerance of the active-set test on the input bounds (absolute, [N] / [N m] and
 #: multiplier units).
 AS_TOL = 1e-9
@@ -64,29 +82,35 @@ class NLPLayout:
     ---------------------------
     x : (N+1, 12) positions of X_j in the decision vector w
     u : (N, 4) positions of U_j in w
+    s : (N, 2) positions of the tilt slacks S_j (of X_{j+1}: phi, theta; in penalty units) in w
     g_init : (12,) rows of ``X_0 - X(k)`` in g
     g_gap : (N, 12) rows of ``X_{j+1} - f(X_j, U_j)`` in g
+    g_tilt : (N, 4) rows ``[phi, theta] - S_j / rho`` (upper bounds) then ``+ S_j / rho`` (lower) of X_{j+1}
     p_x0 : (12,) positions of X(k) in the parameter vector p
     p_ref : (N+1, 12) positions of Xref_j in p
     """
 
     x: np.ndarray
     u: np.ndarray
+    s: np.ndarray
     g_init: np.ndarray
     g_gap: np.ndarray
+    g_tilt: np.ndarray
     p_x0: np.ndarray
     p_ref: np.ndarray
 
     @classmethod
     def stagewise(cls, horizon: int) -> NLPLayout:
-        """The layout of the module docstring for N = ``horizon`` (stage j starts at j (12 + 4))."""
-        N, nx, nu = horizon, N_STATES, N_INPUTS
-        start = (nx + nu) * np.arange(N + 1)
-        g_gap = nx * np.arange(N + 1)[1:, None] + np.arange(nx)                 # gap_j after gap_0, init
-        g_gap[0] = np.arange(nx)
+        """The layout of the module docstring for N = ``horizon``."""
+        N, nx, nu, ns, nt = horizon, N_STATES, N_INPUTS, N_SLACKS, 2 * N_SLACKS
+        start = (nx + nu + ns) * np.arange(N + 1)                     # stage j of w starts here
+        g_start = np.concatenate([[0], nx + nx + nt + (nx + nt) * np.arange(N - 1)])   # gap_j in g
+        g_gap = g_start[:, None] + np.arange(nx)
+        g_tilt = g_gap[:, -1:] + 1 + np.arange(nt)
+        g_tilt[0] += nx                                               # after init in stage 0
         return cls(x=start[:, None] + np.arange(nx), u=start[:N, None] + nx + np.arange(nu),
-                   g_init=nx + np.arange(nx), g_gap=g_gap, p_x0=np.arange(nx),
-                   p_ref=nx + np.arange(nx * (N + 1)).reshape(N + 1, nx))
+                   s=start[:N, None] + nx + nu + np.arange(ns), g_init=nx + np.arange(nx), g_gap=g_gap,
+                   g_tilt=g_tilt, p_x0=np.arange(nx), p_ref=nx + np.arange(nx * (N + 1)).reshape(N + 1, nx))
 
     @property
     def horizon(self) -> int:
@@ -94,10 +118,20 @@ class NLPLayout:
 
     @property
     def n_w(self) -> int:
+        return self.x.size + self.u.size + self.s.size
+
+    @property
+    def n_w_thesis(self) -> int:
+        """dim W of section 4.3.4, 4N + 12(N+1): the decision variables without the tilt slacks."""
         return self.x.size + self.u.size
 
     @property
     def n_g(self) -> int:
+        return self.g_init.size + self.g_gap.size + self.g_tilt.size
+
+    @property
+    def n_g_equality(self) -> int:
+        """Equality constraints G_2 of (4.49): 12(N+1) (the tilt rows are inequalities)."""
         return self.g_init.size + self.g_gap.size
 
     @property
@@ -112,8 +146,9 @@ class NLPLayout:
     @property
     def stage_sizes(self) -> dict[str, list[int]]:
         """Stage structure (FATROP/HPIPM 'manual' structure): nx, nu, ng per stage 0..N."""
-        N = self.horizon
-        return {"N": N, "nx": [N_STATES] * (N + 1), "nu": [N_INPUTS] * N + [0], "ng": [N_STATES] + [0] * N}
+        N, nt = self.horizon, self.g_tilt.shape[1]
+        return {"N": N, "nx": [N_STATES] * (N + 1), "nu": [N_INPUTS + N_SLACKS] * N + [0],
+                "ng": [N_STATES + nt] + [nt] * (N - 1) + [0]}
 
 
 def shift_stages(values: np.ndarray) -> np.ndarray:
@@ -128,7 +163,8 @@ class OCP:
     Attributes: ``layout`` (:class:`NLPLayout`), ``nlp`` (CasADi ``{"x", "p", "f", "g"}``), the bounds
     ``lbw, ubw, lbg, ubg``, ``f_d`` (prediction model), ``u_ref`` (what the R-term pulls towards),
     ``u_hover`` (hover input clipped to the bounds), ``stage_cost`` (SX ``l(x, u, xref)`` of (4.40)),
-    ``cost_function`` (``J_N(w, p)`` of (4.42)) and ``constraint_function`` (``g(w, p)``).
+    ``cost_function`` (``J_N(w, p)`` of (4.42), without the slack penalty) and ``constraint_function``
+    (``g(w, p)``).
     """
 
     def __init__(self, settings: NMPCSettings, params: QuadParams, limits: InputLimits) -> None:
@@ -144,14 +180,12 @@ class OCP:
         self.stage_cost = ca.Function("l", [x, u, xr], [ca.bilin(ca.diag(ca.DM(settings.Q)), e, e)
                                                         + ca.bilin(ca.diag(ca.DM(settings.R)), v, v)])  # (4.40)
         w, p = ca.SX.sym("w", lay.n_w), ca.SX.sym("p", lay.n_p)
-        X, U = self.stages(w)
-        x_k, XR = self.parameters(p)
-        cost = self.tracking_cost(X, U, XR)
-        gaps = X[:, 1:] - ca.horzcat(*[self.f_d(X[:, j], U[:, j]) for j in range(N)])   # (4.48), FATROP sign
-        g = ca.vertcat(gaps[:, 0], X[:, 0] - x_k, *[gaps[:, j] for j in range(1, N)])    # (4.49) first row
+        f, g = self.objective(w, p), self.constraints(w, p)
         self._check_layout(w, p, g)
-        self.nlp = {"x": w, "p": p, "f": cost, "g": g}
-        self.cost_function = ca.Function("J_N", [w, p], [cost], ["w", "p"], ["J"])
+        self.nlp = {"x": w, "p": p, "f": f, "g": g}
+        X, U, _ = self.stages(w)
+        self.cost_function = ca.Function("J_N", [w, p], [self.tracking_cost(X, U, self.parameters(p)[1])],
+                                         ["w", "p"], ["J"])
         self.constraint_function = ca.Function("G", [w, p], [g], ["w", "p"], ["g"])
         self._cost_w, self._cost_p, self._cost_out = np.zeros(lay.n_w), np.zeros(lay.n_p), np.zeros(1)
         self._cost_call = BufferedCall(self.cost_function, [self._cost_w, self._cost_p], [self._cost_out])
@@ -159,15 +193,16 @@ class OCP:
 
     # --- the stage layout, derived here only --------------------------------------------------------------
     def stages(self, w):
-        """(X (12, N+1), U (4, N)) of a stage-wise decision vector (CasADi SX/MX), columns = stages."""
+        """(X (12, N+1), U (4, N), S (2, N)) of a stage-wise decision vector (CasADi SX/MX), columns = stages."""
         N, nx, nu = self.horizon, N_STATES, N_INPUTS
-        Z = ca.reshape(w[:(nx + nu) * N], nx + nu, N)
-        return ca.horzcat(Z[:nx, :], w[(nx + nu) * N:]), Z[nx:, :]
+        width = nx + nu + N_SLACKS
+        Z = ca.reshape(w[:width * N], width, N)
+        return ca.horzcat(Z[:nx, :], w[width * N:]), Z[nx:nx + nu, :], Z[nx + nu:, :]
 
-    def join(self, X, U):
-        """The decision vector of stage matrices ``X`` (12, N+1), ``U`` (4, N): inverse of :meth:`stages`."""
+    def join(self, X, U, S):
+        """The decision vector of stage matrices X (12, N+1), U (4, N), S (2, N): inverse of :meth:`stages`."""
         N = self.horizon
-        return ca.vertcat(ca.vec(ca.vertcat(X[:, :N], U)), X[:, N])
+        return ca.vertcat(ca.vec(ca.vertcat(X[:, :N], U, S)), X[:, N])
 
     def parameters(self, p):
         """(X(k) (12,), R_X(k) (12, N+1)) of a parameter vector (CasADi), column j = Xref_j."""
@@ -178,29 +213,53 @@ class OCP:
         N = self.horizon
         return ca.sum2(self.stage_cost.map(N)(X[:, :N], U, XR[:, :N]))
 
+    def objective(self, w, p):
+        """J_N plus the exact penalty of the tilt slacks (SX: expanded, for the NLP solvers; MX: mapped)."""
+        X, U, S = self.stages(w)
+        return self.tracking_cost(X, U, self.parameters(p)[1]) + ca.sum1(ca.sum2(S))    # rho |excess| (see tilt)
+
+    def constraints(self, w, p):
+        """g(w, p) in the layout's order [gap_0, init, tilt_0, gap_1, tilt_1, ...] (SX or MX, like :meth:`objective`)."""
+        X, U, S = self.stages(w)
+        N = self.horizon
+        F = self.f_d.map(N)(X[:, :N], U)                                       # f(X_j, U_j) = X_{j+1}
+        gaps = X[:, 1:] - F                                                    # (4.48), FATROP sign
+        tilt = F[list(TILT_STATES), :]
+        excess = S / self.settings.tilt_penalty          # S is the penalty rho s itself: unit gradient in f
+        soft = ca.vertcat(tilt - excess, tilt + excess)                        # (4.62), soft
+        return ca.vertcat(gaps[:, 0], X[:, 0] - self.parameters(p)[0], soft[:, 0],     # (4.49) first row
+                          ca.vec(ca.vertcat(gaps[:, 1:], soft[:, 1:])))
+
     def _check_layout(self, w, p, g) -> None:
         """Sizes and index maps against the symbols (no blind slicing); sparse, so memory grows with N."""
         lay, N, nx, nu = self.layout, self.horizon, N_STATES, N_INPUTS
-        check_size("decision vector w", w.shape, (nu * N + nx * (N + 1), 1))        # dimension stated in 4.3.4
-        check_size("constraints g", g.shape, (nx * (N + 1), 1))
+        check_size("decision vector w", w.shape, (nu * N + nx * (N + 1) + N_SLACKS * N, 1))   # 4.3.4 + slacks
+        check_size("constraints g", g.shape, (nx * (N + 1) + 2 * N_SLACKS * N, 1))
         check_size("parameters p", p.shape, (nx * (N + 2), 1))
         check_size("layout n_w", (lay.n_w,), (w.shape[0],))
         check_size("layout n_g", (lay.n_g,), (g.shape[0],))
-        X, U = self.stages(w)
-        xs, us = (np.asarray(ca.evalf(ca.substitute(ca.vec(M), w, ca.DM(np.arange(lay.n_w))))).ravel()
-                  for M in (X, U))
-        if not (np.array_equal(xs, lay.x.ravel()) and np.array_equal(us, lay.u.ravel())):
-            raise AssertionError("NMPC layout: index maps of X/U do not match the decision vector")
-        x_k, XR = self.parameters(p)
-        pk, pr = (np.asarray(ca.evalf(ca.substitute(ca.vec(M), p, ca.DM(np.arange(lay.n_p))))).ravel()
-                  for M in (x_k, XR))
-        if not (np.array_equal(pk, lay.p_x0) and np.array_equal(pr, lay.p_ref.ravel())):
+
+        def positions(M, v, n):
+            return np.asarray(ca.evalf(ca.substitute(ca.vec(M), v, ca.DM(np.arange(n))))).ravel()
+
+        if not all(np.array_equal(positions(M, w, lay.n_w), idx.ravel())
+                   for M, idx in zip(self.stages(w), (lay.x, lay.u, lay.s))):
+            raise AssertionError("NMPC layout: index maps of X/U/S do not match the decision vector")
+        if not all(np.array_equal(positions(M, p, lay.n_p), idx.ravel())
+                   for M, idx in zip(self.parameters(p), (lay.p_x0, lay.p_ref))):
             raise AssertionError("NMPC layout: index maps of the parameter vector do not match p")
         jac = ca.Function("jac_probe", [w, p], [ca.jacobian(g, w)])(np.zeros(lay.n_w), np.zeros(lay.n_p))
+
+        def block(rows, cols):
+            return ca.DM(jac[np.ravel(rows).tolist(), np.ravel(cols).tolist()]).full()
+
         eye = np.eye(nx)
-        blocks = [(lay.g_init, lay.x[0])] + [(lay.g_gap[j], lay.x[j + 1]) for j in range(N)]
-        if not all(np.array_equal(ca.DM(jac[rows.tolist(), cols.tolist()]).full(), eye) for rows, cols in blocks):
+        if not all(np.array_equal(block(r, c), eye) for r, c in
+                   [(lay.g_init, lay.x[0])] + [(lay.g_gap[j], lay.x[j + 1]) for j in range(N)]):
             raise AssertionError("NMPC layout: constraint rows do not have +I on the states they close")
+        slack_sign = np.vstack([-np.eye(N_SLACKS), np.eye(N_SLACKS)]) / self.settings.tilt_penalty
+        if not all(np.array_equal(block(lay.g_tilt[j], lay.s[j]), slack_sign) for j in range(N)):
+            raise AssertionError("NMPC layout: tilt rows do not hold -s (upper) and +s (lower) of their slacks")
 
     def _build_bounds(self) -> None:
         lay, lim = self.layout, self.limits
@@ -208,23 +267,31 @@ class OCP:
         ubw = np.full(lay.n_w, np.inf)
         lbw[lay.u] = lim.u_min                                               # (4.61)
         ubw[lay.u] = lim.u_max
-        tilt = np.array(TILT_STATES, dtype=int)
-        lbw[lay.x[1:][:, tilt]] = -lim.tilt_ref_max                          # (4.62), X_1..X_N
-        ubw[lay.x[1:][:, tilt]] = lim.tilt_ref_max
+        lbw[lay.s] = 0.0                                                     # slacks of (4.62) >= 0
         self.lbw, self.ubw = lbw, ubw
         self.lbg = np.zeros(lay.n_g)                                         # G_2(W) = 0 (4.49)
         self.ubg = np.zeros(lay.n_g)
+        half = N_SLACKS
+        self.ubg[lay.g_tilt[:, :half]], self.lbg[lay.g_tilt[:, :half]] = lim.tilt_ref_max, -np.inf   # (4.62)
+        self.lbg[lay.g_tilt[:, half:]], self.ubg[lay.g_tilt[:, half:]] = -lim.tilt_ref_max, np.inf
         for name, arr, n in (("lbx", lbw, lay.n_w), ("ubx", ubw, lay.n_w), ("lbg", self.lbg, lay.n_g),
                              ("ubg", self.ubg, lay.n_g)):
             check_size(name, arr.shape, (n,))
         self.tilt_index = lay.x[1:][:, list(TILT_STATES)].ravel()
 
+    def tilt_violation(self, w: np.ndarray) -> float:
+        """Largest |phi|, |theta| of X_1..X_N beyond tilt_ref_max [rad] (0 when (4.62) holds)."""
+        return max(0.0, float(np.max(np.abs(w[self.tilt_index]))) - self.limits.tilt_ref_max)
+
     # --- numeric helpers ----------------------------------------------------------------------------------
     def cold_guess(self, x0: np.ndarray) -> np.ndarray:
-        """Initial guess without a previous plan: X_j = X(k) for all j, U_j = hover input."""
+        """Initial guess without a previous plan: X_j = X(k) for all j, U_j = hover input, S_j = the tilt
+        violation of X(k) (so that the guess satisfies the soft bounds)."""
         w = np.zeros(self.layout.n_w)
         w[self.layout.x] = x0
         w[self.layout.u] = self.u_hover
+        excess = np.maximum(0.0, np.abs(np.asarray(x0)[list(TILT_STATES)]) - self.limits.tilt_ref_max)
+        w[self.layout.s] = self.settings.tilt_penalty * excess
         return w
 
     def parameter_vector(self, x0: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
@@ -253,15 +320,15 @@ class OCP:
         """Decision vector (or bound multipliers) shifted by one stage, last stage doubled, (4.57)-(4.59)."""
         lay = self.layout
         out = np.array(w, dtype=float, copy=True)
-        out[lay.x] = shift_stages(w[lay.x])
-        out[lay.u] = shift_stages(w[lay.u])
+        for idx in (lay.x, lay.u, lay.s):
+            out[idx] = shift_stages(w[idx])
         return out
 
     def shift_lam_g(self, lam_g: np.ndarray) -> np.ndarray:
-        """Constraint multipliers shifted by one stage (the costates lambda_j -> lambda_{j+1})."""
-        rows = self.layout.costate
+        """Constraint multipliers shifted by one stage (costates lambda_j -> lambda_{j+1}, tilt rows alike)."""
         out = np.array(lam_g, dtype=float, copy=True)
-        out[rows] = shift_stages(lam_g[rows])
+        for rows in (self.layout.costate, self.layout.g_tilt):
+            out[rows] = shift_stages(lam_g[rows])
         return out
 
     def shift(self, it: Iterate) -> Iterate:

@@ -42,9 +42,12 @@ class RiccatiKernel:
     fixed inputs.  The stage functions are CasADi SX (structural zeros of A_j, B_j and the diagonal
     weights are exploited symbolically).
 
+    The tilt bounds (4.62) are not part of this QP: its step sets every tilt slack to 0, and the caller
+    checks the new tilts (a step that violates them is solved by the general QP solver instead).
+
     ``w``/``p``/``free``/``fix``/``lam`` are NumPy input buffers; ``w_new`` (= w + dw), ``costate``
     (N+1, 12), ``nu`` (N, 4) (minus the gradient of the Lagrangian w.r.t. U: the bound multipliers of the
-    fixed inputs, CasADi's sign convention) and ``cost`` (J_N of (4.42) at ``w_new``) are output buffers.
+    fixed inputs, CasADi's sign convention) and ``cost`` (the objective at ``w_new``) are output buffers.
     """
 
     def __init__(self, ocp: OCP, exact_hessian: bool, jit: bool, tag: str) -> None:
@@ -117,7 +120,7 @@ class RiccatiKernel:
         lay = ocp.layout
         W, Pp = ca.MX.sym("w", lay.n_w), ca.MX.sym("p", lay.n_p)
         FREE, FIX, LAM = ca.MX.sym("free", nu * N), ca.MX.sym("fix", nu * N), ca.MX.sym("lam", nx * N)
-        X, U = ocp.stages(W)
+        X, U, S = ocp.stages(W)
         XR = ocp.parameters(Pp)[1][:, :N]
         rev = list(range(N - 1, -1, -1))
         b_args = [ca.MX.zeros(nx * nx + nx, 1), X[:, rev], U[:, rev], X[:, 1:][:, rev], XR[:, rev],
@@ -131,10 +134,10 @@ class RiccatiKernel:
         dx0 = ocp.parameters(Pp)[0] - X[:, 0]                        # linearised (4.49), first row
         f_args = [dx0, Am, Bm_, dm, KKm, acc_in, X[:, :N], U, XR] + ([b_out[6][:, rev]] if exact_hessian else [])
         DXn, DU, LAMn, NU = forward.mapaccum(f"{tag}_fwN", N)(*f_args)
-        W_new = W + ocp.join(ca.horzcat(dx0, DXn), DU)
+        W_new = ocp.join(X + ca.horzcat(dx0, DXn), U + DU, ca.MX.zeros(S.shape))   # tilt slacks -> 0
         costate = ca.horzcat(ca.mtimes(P0, dx0) + p0, LAMn)
         m_ins = [W, Pp, FREE, FIX] + ([LAM] if exact_hessian else [])
-        fn = ca.Function(tag, m_ins, [W_new, ca.vec(costate), ca.vec(NU), ocp.cost_function(W_new, Pp)])
+        fn = ca.Function(tag, m_ins, [W_new, ca.vec(costate), ca.vec(NU), ocp.objective(W_new, Pp)])
         self.instructions = {"backward_stage": backward.n_instructions(), "forward_stage": forward.n_instructions()}
         self.function, self.how = compile_function(fn) if jit else (fn, "vm: jit=False")
 

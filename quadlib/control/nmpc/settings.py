@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc import backend as registry
-from quadlib.core.validate import positive, positive_int, psd_matrix, spd_matrix
+from quadlib.core.validate import finite_scalar, positive, positive_int, psd_matrix, spd_matrix
 from quadlib.vehicle.model import N_INPUTS, N_STATES
 
 INTEGRATORS = ("euler", "rk4")
@@ -24,6 +24,14 @@ RTI_QP_SOLVERS = ("riccati",) + CONIC_QP_SOLVERS
 #: rate r (the thesis prints 11 entries for 12 states).
 Q_TABLE_4_4 = (1.0,) * 11 + (0.0,)
 R_TABLE_4_4 = (1.0, 1.0, 1.0, 1.0)
+#: Horizons N accepted: N = 1 cannot work (X_0 is pinned, so J_N = ||X_0 - Xref_0||_Q^2 + ||U_0||_R^2 and
+#: the optimal control is always U_0 = U_ref); above MAX_HORIZON building the NLP takes too long (measured:
+#: N = 2000 builds in ~15 s and ~0.4 GB with IPOPT; memory and time grow linearly in N).
+MIN_HORIZON, MAX_HORIZON = 2, 2000
+#: Default exact-penalty weight of the soft tilt bounds (4.62) [1/rad]: above the tilt-bound multipliers of
+#: the hard problem up to ~100 m initial errors (measured: 2.2e3 at N = 100 for a 100 m error), so the soft
+#: and hard solutions agree whenever the hard problem is feasible in that range.
+TILT_PENALTY = 1e4
 #: Types accepted as solver option values (besides one level of nested plugin dicts, e.g. ``{"ipopt": {...}}``).
 _OPTION_SCALARS = (bool, int, float, str, np.integer, np.floating)
 
@@ -40,7 +48,8 @@ class NMPCSettings:
     Attributes
     ----------
     dt : sampling time T of (4.47) = length of one shooting interval [s] (Table 4.4: 0.05 s)
-    horizon : number of shooting intervals N (Table 4.4: 100, i.e. a 5 s prediction horizon)
+    horizon : number of shooting intervals N (Table 4.4: 100, i.e. a 5 s prediction horizon), from
+        :data:`MIN_HORIZON` = 2 (with N = 1 the cost cannot depend on the control) to :data:`MAX_HORIZON`
     Q : the 12 diagonal entries of the state weight of (4.40)-(4.41), order of (3.24), units
         [1/unit(state)^2].  Default: Table 4.4's ``diag(1,...,1,0)`` printed with 11 entries for 12 states,
         read as ones on x..q and 0 on the yaw rate r.  Must be >= 0 (positive semi-definite).
@@ -73,6 +82,9 @@ class NMPCSettings:
     input_reference : what the input term of (4.40) penalises: ``'zero'`` = ||U||_R^2 as printed (thesis;
         with the free end state it leaves a small constant altitude offset), or ``'hover'`` =
         ||U - U_hover||_R^2 with U_hover = [m g, 0, 0, 0] (not in the thesis; removes it)
+    tilt_penalty : exact (L1) penalty weight rho on the slacks of the soft tilt bounds (4.62) [1/rad], > 0
+        (default :data:`TILT_PENALTY`): the tilt bounds are soft so that the NLP is feasible from any state
+        (see :mod:`quadlib.control.nmpc.ocp`); the thesis's bounds are hard
     solver_options : CasADi ``nlpsol`` options passed through to the NLP solver (as do-mpc's
         ``nlpsol_opts``), merged over ours: top-level CasADi options and the plugin's own dict, e.g.
         ``{"ipopt": {"linear_solver": "mumps"}}`` or, flat, ``{"ipopt.max_iter": 50}``.  They go to IPOPT
@@ -94,11 +106,16 @@ class NMPCSettings:
     input_reference: str = "zero"
     fallback_qp_solver: str = "piqp"
     jit: bool = True
+    tilt_penalty: float = TILT_PENALTY
     solver_options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        positive("NMPCSettings.dt", self.dt)
-        positive_int("NMPCSettings.horizon", self.horizon)
+        object.__setattr__(self, "dt", positive("NMPCSettings.dt", self.dt))
+        horizon = positive_int("NMPCSettings.horizon", self.horizon, MIN_HORIZON)
+        if horizon > MAX_HORIZON:
+            raise ValueError(f"NMPCSettings.horizon must be <= {MAX_HORIZON} (building the NLP grows with N; "
+                             f"N = {MAX_HORIZON} already takes ~15 s and ~0.4 GB), got {self.horizon!r}")
+        object.__setattr__(self, "horizon", horizon)
         object.__setattr__(self, "Q", _diagonal("NMPCSettings.Q", self.Q, N_STATES, definite=False))
         object.__setattr__(self, "R", _diagonal("NMPCSettings.R", self.R, N_INPUTS, definite=True))
         _choice("NMPCSettings.integrator", self.integrator, INTEGRATORS)
@@ -109,8 +126,8 @@ class NMPCSettings:
         if self.backend not in available:
             raise ValueError(f"NMPCSettings.backend={self.backend!r} is not available in the installed CasADi "
                              f"{ca.__version__}; available backends: {list(available)}")
-        positive_int("NMPCSettings.max_iter", self.max_iter)
-        positive("NMPCSettings.tol", self.tol)
+        object.__setattr__(self, "max_iter", positive_int("NMPCSettings.max_iter", self.max_iter))
+        object.__setattr__(self, "tol", positive("NMPCSettings.tol", self.tol))
         _flag("NMPCSettings.warm_start", self.warm_start)
         if not isinstance(self.rti_qp_solver, str) or self.rti_qp_solver not in RTI_QP_SOLVERS:
             raise ValueError(f"NMPCSettings.rti_qp_solver must be one of {list(RTI_QP_SOLVERS)} (available: "
@@ -118,6 +135,7 @@ class NMPCSettings:
         _choice("NMPCSettings.input_reference", self.input_reference, INPUT_REFERENCES)
         _choice("NMPCSettings.fallback_qp_solver", self.fallback_qp_solver, CONIC_QP_SOLVERS)
         _flag("NMPCSettings.jit", self.jit)
+        object.__setattr__(self, "tilt_penalty", positive("NMPCSettings.tilt_penalty", self.tilt_penalty))
         object.__setattr__(self, "solver_options", solver_options("NMPCSettings.solver_options",
                                                                   self.solver_options))
         registry.backend_class(self.backend).check_settings(self)
@@ -139,10 +157,13 @@ def _flag(name: str, value: Any) -> None:
 
 
 def _diagonal(name: str, value: Any, n: int, definite: bool) -> tuple[float, ...]:
-    """Validate ``n`` diagonal weight entries (PSD or PD) and return them as a tuple of floats."""
-    arr = np.asarray(value, dtype=float) if np.ndim(value) else np.asarray([value], dtype=float)
-    if arr.shape != (n,):
-        raise ValueError(f"{name} must be the {n} diagonal entries of a weight matrix, got shape {arr.shape}")
+    """Validate ``n`` real diagonal weight entries (PSD or PD) and return them as a tuple of floats."""
+    if isinstance(value, (str, bytes, Mapping)) or not np.iterable(value):
+        raise ValueError(f"{name} must be the {n} diagonal entries of a weight matrix, got {value!r}")
+    if np.ndim(value) != 1 or len(value) != n:
+        raise ValueError(f"{name} must be the {n} diagonal entries of a weight matrix, got shape "
+                         f"{np.shape(value)}")
+    arr = np.array([finite_scalar(f"{name}[{i}]", v) for i, v in enumerate(value)])   # no complex, no str
     (spd_matrix if definite else psd_matrix)(name, arr, n)
     return tuple(float(v) for v in arr)
 

@@ -76,17 +76,23 @@ class SQPSolver:
         #: Merit function of the line search of the converging SQP iterations.
         self.merit = MeritFunction(ocp, settings.jit)
         #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
-        #: backtracking steps, NLPs handed to the backup solver.
+        #: backtracking steps, NLPs handed to the backup solver, single-step calls iterated to convergence.
         self.stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0, "backtracks": 0,
-                      "nlp_backups": 0}
+                      "nlp_backups": 0, "escalations": 0}
         self._backup = None
         if settings.solver_options:                     # they are the backup's: check them now
             self._backup = registry.backend_class(BACKUP_BACKEND)(ocp, settings)
 
     # ---------------------------------------------------------------------------------------------
     def iterate(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None, converge: bool,
-                allow_conic: bool) -> BackendResult:
+                allow_conic: bool, escalate: bool = False) -> BackendResult:
         """SQP steps from ``warm`` (or the cold guess): one step, or until converged when ``converge``.
+
+        With ``escalate``, a single-step call whose QP step reaches a tilt bound (4.62) is solved by the
+        backup solver instead, warm-started from ``warm`` (counted in ``stats['escalations']``): one
+        Gauss-Newton step linearised far from the solution is not enough there (measured: the RTI lost
+        the vehicle from a 100 m error), and Gauss-Newton SQP iterations with the general QP solver did
+        not converge there within ``SQP_MAX_STEPS``.
 
         Converging iterations take exact-Hessian Newton steps if ``exact_hessian`` (Gauss-Newton whenever
         a Newton step is not a descent direction or does not contract), line search on an exact-penalty
@@ -109,11 +115,16 @@ class SQPSolver:
         qp_iter, status, converged, prev_step = 0, "not run", False, math.inf
         step, mu, ok = 0, 0.0, False
         try:
-            for step in range(1, max_steps + 1):
+            while step < max_steps:
+                step += 1
                 qp = self.qp_step(w, p, active, lam_g, lam_x, newton, allow_conic)
                 qp_iter += qp.qp_iterations
                 status, ok = qp.status, qp.ok
                 if not ok:
+                    break
+                if escalate and not converge and self._reaches_tilt_bound(qp.w):
+                    self.stats["escalations"] += 1
+                    converge = True                      # not converged: the backup solves this period
                     break
                 dw = qp.w - w
                 w_scale = 1.0 + float(np.max(np.abs(w)))
@@ -146,7 +157,7 @@ class SQPSolver:
             ok, error = False, exc
         if converge and not converged:
             # exactness first: the backup interior-point solver, warm-started from the SQP iterate
-            start = Iterate(w, lam_x, lam_g) if step > 1 else None
+            start = Iterate(w, lam_x, lam_g) if step > 1 or warm is not None else None
             res = self._backup_solve(p, x0, start)
             res.iterations += step
             res.qp_iterations = qp_iter
@@ -156,6 +167,9 @@ class SQPSolver:
         if not ok:
             return BackendResult(False, status, step, None, qp_iterations=qp_iter)
         return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter)
+
+    def _reaches_tilt_bound(self, w: np.ndarray) -> bool:
+        return bool(np.max(np.abs(w[self.ocp.tilt_index])) >= self.ocp.limits.tilt_ref_max - AS_TOL)
 
     def _backup_solve(self, p: np.ndarray, x0: np.ndarray, start: Iterate | None) -> BackendResult:
         """Solve the NLP with the backup backend (built on first use) from ``start`` (or the cold guess)."""
@@ -276,12 +290,13 @@ class SQPBackend(Backend):
     Subclasses set ``exact_hessian`` (Newton QPs), ``converge_every_call`` (iterate every call to
     convergence, else only the first, initialising call; later calls take one step) and
     ``conic_fallback`` (a QP the Riccati solver cannot handle goes to the general QP solver; otherwise the
-    NLP goes to the backup solver).
+    NLP goes to the backup solver) and ``escalate_at_tilt_bound`` (see :meth:`SQPSolver.iterate`).
     """
 
     exact_hessian: ClassVar[bool]
     converge_every_call: ClassVar[bool]
     conic_fallback: ClassVar[bool]
+    escalate_at_tilt_bound: ClassVar[bool] = False
 
     def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
         super().__init__(ocp, settings)
@@ -303,7 +318,8 @@ class SQPBackend(Backend):
 
     def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
         converge = warm is None or self.converge_every_call
-        return self.solver.iterate(p, x0, warm, converge, allow_conic=self.conic_fallback)
+        return self.solver.iterate(p, x0, warm, converge, allow_conic=self.conic_fallback,
+                                   escalate=self.escalate_at_tilt_bound)
 
     def describe(self) -> dict:
         return self.solver.describe()

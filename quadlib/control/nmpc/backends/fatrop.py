@@ -3,7 +3,9 @@ algebra) with the stage structure given explicitly (``structure_detection='manua
 
 FATROP's CasADi interface takes only a primal initial guess; see :data:`FATROP_WARM_OPTIONS` for the warm
 solve.  A warm solve that fails is retried once with the cold options (robust barrier) before it counts
-as a failure.
+as a failure.  FATROP runs in a child process whose calls are watched by a timeout
+(:mod:`quadlib.control.nmpc.backends.isolated`): on some far-off-nominal problems it cannot solve, FATROP
+1.1.8 never returns.
 """
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ class FatropBackend(NlpsolBackend):
     plugin = "fatrop"
     retry_warm_failures_cold = True
     checks_options_on_call = True
+    #: FATROP can loop forever on some problems it cannot solve: it runs in a child process, watched.
+    isolate = True
 
     def options(self, warm: bool) -> dict:
         s = self.settings

@@ -21,7 +21,9 @@ class NlpsolBackend(Backend):
     Subclasses give :meth:`options` (ours, for a cold or a warm-started solve; ``NMPCSettings.solver_options``
     are merged over them).  Warm start: the shifted primal-dual point (the plugin may ignore the duals).
     With ``retry_warm_failures_cold`` a warm solve that fails is retried once with the cold options
-    (counted in ``stats['warm_retries']``) before it counts as a failure.
+    (counted in ``stats['warm_retries']``) before it counts as a failure.  With ``isolate`` the solver runs
+    in a child process (:mod:`quadlib.control.nmpc.backends.isolated`) and a solve that has not returned
+    after ``solve_timeout`` seconds is stopped and counts as a failure (``stats['timeouts']``).
     """
 
     plugin: ClassVar[str]
@@ -29,14 +31,22 @@ class NlpsolBackend(Backend):
     #: The plugin checks its own option names only when it is first called (FATROP): with user options,
     #: one probe solve at build time turns an unknown name into a ``ValueError`` there.
     checks_options_on_call: ClassVar[bool] = False
+    isolate: ClassVar[bool] = False
+    solve_timeout: ClassVar[float] = 30.0
 
-    def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
+    def __init__(self, ocp: OCP, settings: NMPCSettings, in_process: bool = False) -> None:
         super().__init__(ocp, settings)
-        #: NLP backends: warm solves retried with the cold options.
-        self.stats = {"warm_retries": 0}
-        self._solvers: dict[bool, ca.Function] = {False: self._build(False)}
-        if settings.warm_start:
-            self._solvers[True] = self._build(True)
+        #: NLP backends: warm solves retried with the cold options; solves stopped by the watchdog.
+        self.stats = {"warm_retries": 0, "timeouts": 0}
+        self._remote = None
+        self._solvers: dict[bool, ca.Function] = {}
+        if self.isolate and not in_process:
+            from quadlib.control.nmpc.backends.isolated import IsolatedSolver
+            self._remote = IsolatedSolver(type(self), ocp, settings, self.solve_timeout)
+        else:
+            self._solvers[False] = self._build(False)
+            if settings.warm_start:
+                self._solvers[True] = self._build(True)
 
     @classmethod
     def available(cls) -> bool:
@@ -71,6 +81,20 @@ class NlpsolBackend(Backend):
             self._solvers[warm] = self._build(warm)
         return self._solvers[warm]
 
+    def solve_raw(self, warm: bool, args: dict) -> tuple[dict | None, dict, str | None]:
+        """One call of the cold or warm solver: ``(x/lam_x/lam_g arrays or None, stats, error message)``."""
+        if self._remote is not None:
+            sol, stats, error = self._remote.solve(warm, args)
+            if error is not None and self._remote.timed_out:
+                self.stats["timeouts"] += 1
+            return sol, stats, error
+        solver = self._solver(warm)
+        try:
+            sol = solver(**args)
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
+            return None, {}, str(exc)
+        return {k: np.asarray(sol[k]).ravel() for k in ("x", "lam_x", "lam_g")}, solver.stats(), None
+
     def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
         ocp = self.ocp
         args = dict(p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
@@ -78,27 +102,16 @@ class NlpsolBackend(Backend):
             args.update(x0=warm.w, lam_x0=warm.lam_x, lam_g0=warm.lam_g)
         else:
             args["x0"] = ocp.cold_guess(x0)
-        solver = self._solver(warm is not None)
-        sol, error = self._call(solver, args)
+        sol, stats, error = self.solve_raw(warm is not None, args)
         if (warm is not None and self.retry_warm_failures_cold
-                and (error is not None or not bool(solver.stats().get("success", False)))):
+                and (error is not None or not bool(stats.get("success", False)))):
             self.stats["warm_retries"] += 1          # robust retry: cold barrier from the shifted plan
-            solver = self._solver(False)
-            sol, error = self._call(solver, args)
+            sol, stats, error = self.solve_raw(False, args)
         if error is not None:
-            return BackendResult(False, "solver exception", 0, None, detail=str(error))
-        stats = solver.stats()
-        iterate = Iterate(w=np.asarray(sol["x"]).ravel(), lam_x=np.asarray(sol["lam_x"]).ravel(),
-                          lam_g=np.asarray(sol["lam_g"]).ravel())
+            return BackendResult(False, "solver exception", 0, None, detail=error)
+        iterate = Iterate(w=sol["x"], lam_x=sol["lam_x"], lam_g=sol["lam_g"])
         return BackendResult(bool(stats.get("success", False)), status_string(stats),
                              int(stats.get("iter_count", -1)), iterate)
-
-    @staticmethod
-    def _call(solver: ca.Function, args: dict):
-        try:
-            return solver(**args), None
-        except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
-            return None, exc
 
     def describe(self) -> dict:
         return {"nlp_stats": dict(self.stats)}

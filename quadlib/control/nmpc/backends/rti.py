@@ -6,7 +6,9 @@ the dynamics are linearised at the shifted previous plan and the QP is solved by
 almost always empty, so one Riccati solve per period.  QPs with an active tilt bound (4.62), which the
 Riccati solver does not handle, go to the general sparse QP solver ``fallback_qp_solver`` (PIQP; counted
 in ``stats['conic_fallbacks']``).  The very first call (no previous plan) iterates the SQP (line search)
-to convergence, so that the real-time iterations start from a converged plan.
+to convergence, so that the real-time iterations start from a converged plan.  A period whose QP step
+reaches a tilt bound is handed to the backup IPOPT, warm-started from the shifted plan (far from the
+reference one linearised step is not enough; counted in ``stats['escalations']``).
 """
 from __future__ import annotations
 
@@ -22,3 +24,4 @@ class RTIBackend(SQPBackend):
     exact_hessian = False
     converge_every_call = False
     conic_fallback = True
+    escalate_at_tilt_bound = True
