@@ -1,8 +1,9 @@
 """C code generation for the small NMPC kernels, a private compile cache, and buffer-based calls.
 
-Code generation is used only for the small kernels (Riccati solve, merit function), never for the whole
-NLP (JIT-compiling the N = 100 NLP with ``gcc -O1`` ran for more than 11 minutes); without a C compiler
-the kernels run in CasADi's virtual machine with the same numbers.
+Code generation is used only for the small kernels (Riccati solve, merit function), whose code does not
+grow with N (the stages are mapped), never for the whole NLP (its straight-line code grows with N and gcc
+does not finish it in useful time); without a C compiler the kernels run in CasADi's virtual machine with
+the same numbers.
 
 Loading compiled code is safe by construction (issue 12, item 1):
 

@@ -82,19 +82,29 @@ STATE_RANGE = {"position [m]": ((State.X, State.Y, State.Z), 1e4),
                "body rates [rad/s]": ((State.P, State.Q, State.R), 1e2)}
 
 
+_STATE_LIMIT = np.empty(N_STATES)
+for _idx, _limit in STATE_RANGE.values():
+    _STATE_LIMIT[list(_idx)] = _limit
+
+
 def out_of_range(x: np.ndarray) -> str:
     """Which part of the state(s) ``x`` (..., 12) lies outside :data:`STATE_RANGE` ('' if none)."""
-    for what, (idx, limit) in STATE_RANGE.items():
-        if np.any(np.abs(np.asarray(x)[..., list(idx)]) >= limit):
-            return f"{what} beyond {limit:g}"
-    return ""
+    outside = np.abs(x) >= _STATE_LIMIT
+    if not outside.any():
+        return ""
+    first = int(np.argmax(outside.reshape(-1, N_STATES).any(axis=0)))
+    what = next(w for w, (idx, _) in STATE_RANGE.items() if first in idx)
+    return f"{what} beyond {_STATE_LIMIT[first]:g}"
 
 
 def unwrap_yaw_reference(x_ref: np.ndarray, psi: float) -> np.ndarray:
     """``x_ref`` (N+1, 12) with its yaw made continuous along the horizon and moved by a multiple of 2 pi to
     within pi of the current yaw ``psi`` [rad] (same headings, the shortest turn)."""
+    yaw = x_ref[:, State.PSI]
+    if abs(psi - yaw[0]) <= np.pi and np.all(np.abs(np.diff(yaw)) <= np.pi):
+        return x_ref                                      # already continuous and within pi of psi
     out = np.array(x_ref, dtype=float, copy=True)
-    yaw = np.unwrap(out[:, State.PSI])
+    yaw = np.unwrap(yaw)
     out[:, State.PSI] = yaw + 2 * np.pi * np.round((psi - yaw[0]) / (2 * np.pi))
     return out
 

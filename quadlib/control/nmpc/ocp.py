@@ -53,6 +53,7 @@ Choices where the thesis is silent or inconsistent:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -138,7 +139,7 @@ class NLPLayout:
     def n_p(self) -> int:
         return self.p_x0.size + self.p_ref.size
 
-    @property
+    @cached_property
     def costate(self) -> np.ndarray:
         """(N+1, 12) rows of g whose multipliers are the costates lambda_0..lambda_N (init, gap_0..)."""
         return np.vstack([self.g_init[None, :], self.g_gap])
@@ -316,20 +317,30 @@ class OCP:
         return np.asarray(self.constraint_function(w, p)).ravel()
 
     # --- warm start and multiplier maps -------------------------------------------------------------------
+    @cached_property
+    def _shift_w_index(self) -> np.ndarray:
+        """w[index] is w shifted by one stage: each stage-wise block's rows moved up, the last one doubled."""
+        lay = self.layout
+        index = np.arange(lay.n_w)
+        for block in (lay.x, lay.u, lay.s):
+            index[block] = shift_stages(block)
+        return index
+
+    @cached_property
+    def _shift_g_index(self) -> np.ndarray:
+        lay = self.layout
+        index = np.arange(lay.n_g)
+        for block in (lay.costate, lay.g_tilt):
+            index[block] = shift_stages(block)
+        return index
+
     def shift_w(self, w: np.ndarray) -> np.ndarray:
         """Decision vector (or bound multipliers) shifted by one stage, last stage doubled, (4.57)-(4.59)."""
-        lay = self.layout
-        out = np.array(w, dtype=float, copy=True)
-        for idx in (lay.x, lay.u, lay.s):
-            out[idx] = shift_stages(w[idx])
-        return out
+        return np.asarray(w, dtype=float)[self._shift_w_index]
 
     def shift_lam_g(self, lam_g: np.ndarray) -> np.ndarray:
         """Constraint multipliers shifted by one stage (costates lambda_j -> lambda_{j+1}, tilt rows alike)."""
-        out = np.array(lam_g, dtype=float, copy=True)
-        for rows in (self.layout.costate, self.layout.g_tilt):
-            out[rows] = shift_stages(lam_g[rows])
-        return out
+        return np.asarray(lam_g, dtype=float)[self._shift_g_index]
 
     def shift(self, it: Iterate) -> Iterate:
         """The iterate shifted by one stage: the warm start of the next control period."""

@@ -1,11 +1,12 @@
 """Structure-exploiting QP of the RTI / SQP backends: one Riccati solve of the SQP step, as ONE function.
 
-Why (measured when it was written, see ``results/bench.json`` for today's numbers): the general sparse QP
-solvers spent most of an RTI step in the QP, and CasADi's HPIPM interface bounds every variable with
-+-1e8, allocates per call and takes no dual warm start.  The Riccati kernel exploits what the generic
-solvers cannot: A_j has 38 and B_j 6 nonzeros out of 144 and 48, Q and R are diagonal, and in the closed
-loop almost no input bound is active, so one solve is one backward and one forward sweep, compiled once
-(:func:`~quadlib.control.nmpc.codegen.compile_function`) and called through CasADi's buffer interface.
+Why: the general sparse QP solvers spend most of an RTI step in the QP, and CasADi's HPIPM interface
+bounds every variable with +-1e8, allocates per call and takes no dual warm start.  The Riccati kernel
+exploits what the generic solvers cannot: A_j has 38 and B_j 6 nonzeros out of 144 and 48, Q and R are
+diagonal, and in the closed loop almost no input bound is active, so one solve is one backward and one
+forward sweep, compiled once (:func:`~quadlib.control.nmpc.codegen.compile_function`) and called through
+CasADi's buffer interface.  ``python -m quadlib bench`` measures it against the general QP solver
+(``'rti:piqp'``).
 """
 from __future__ import annotations
 

@@ -25,8 +25,8 @@ RTI_QP_SOLVERS = ("riccati",) + CONIC_QP_SOLVERS
 Q_TABLE_4_4 = (1.0,) * 11 + (0.0,)
 R_TABLE_4_4 = (1.0, 1.0, 1.0, 1.0)
 #: Horizons N accepted: N = 1 cannot work (X_0 is pinned, so J_N = ||X_0 - Xref_0||_Q^2 + ||U_0||_R^2 and
-#: the optimal control is always U_0 = U_ref); above MAX_HORIZON building the NLP takes too long (measured:
-#: N = 2000 builds in ~15 s and ~0.4 GB with IPOPT; memory and time grow linearly in N).
+#: the optimal control is always U_0 = U_ref); MAX_HORIZON (100 s of prediction at Table 4.4's 50 ms) bounds
+#: the memory and time of building the NLP, which grow linearly in N (the README lists the measured cost).
 MIN_HORIZON, MAX_HORIZON = 2, 2000
 #: Default exact-penalty weight of the soft tilt bounds (4.62) [1/rad]: above the tilt-bound multipliers of
 #: the hard problem up to ~100 m initial errors (measured: 2.2e3 at N = 100 for a 100 m error), so the soft
@@ -113,8 +113,8 @@ class NMPCSettings:
         object.__setattr__(self, "dt", positive("NMPCSettings.dt", self.dt))
         horizon = positive_int("NMPCSettings.horizon", self.horizon, MIN_HORIZON)
         if horizon > MAX_HORIZON:
-            raise ValueError(f"NMPCSettings.horizon must be <= {MAX_HORIZON} (building the NLP grows with N; "
-                             f"N = {MAX_HORIZON} already takes ~15 s and ~0.4 GB), got {self.horizon!r}")
+            raise ValueError(f"NMPCSettings.horizon must be <= {MAX_HORIZON} (memory and time of building the "
+                             f"NLP grow with N), got {self.horizon!r}")
         object.__setattr__(self, "horizon", horizon)
         object.__setattr__(self, "Q", _diagonal("NMPCSettings.Q", self.Q, N_STATES, definite=False))
         object.__setattr__(self, "R", _diagonal("NMPCSettings.R", self.R, N_INPUTS, definite=True))

@@ -44,6 +44,8 @@ class QPStep:
     active: np.ndarray | None
     qp_iterations: int
     status: str
+    #: largest |phi|, |theta| of the new plan's X_1..X_N [rad] (NaN when not known)
+    max_tilt: float = float("nan")
 
 
 class SQPSolver:
@@ -122,7 +124,7 @@ class SQPSolver:
                 status, ok = qp.status, qp.ok
                 if not ok:
                     break
-                if escalate and not converge and self._reaches_tilt_bound(qp.w):
+                if escalate and not converge and qp.max_tilt >= ocp.limits.tilt_ref_max - AS_TOL:
                     self.stats["escalations"] += 1
                     converge = True                      # not converged: the backup solves this period
                     break
@@ -167,9 +169,6 @@ class SQPSolver:
         if not ok:
             return BackendResult(False, status, step, None, qp_iterations=qp_iter)
         return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter)
-
-    def _reaches_tilt_bound(self, w: np.ndarray) -> bool:
-        return bool(np.max(np.abs(w[self.ocp.tilt_index])) >= self.ocp.limits.tilt_ref_max - AS_TOL)
 
     def _backup_solve(self, p: np.ndarray, x0: np.ndarray, start: Iterate | None) -> BackendResult:
         """Solve the NLP with the backup backend (built on first use) from ``start`` (or the cold guess)."""
@@ -229,13 +228,14 @@ class SQPSolver:
             active[add_lo], active[add_hi], active[drop] = -1, 1, 0
         if not settled:
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
-        if np.max(np.abs(k.w_new[ocp.tilt_index])) > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active
+        max_tilt = float(np.max(np.abs(k.w_new[ocp.tilt_index])))
+        if max_tilt > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active: the general QP
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
         lam_x_new = np.zeros(lay.n_w)
         if not free.all():
             lam_x_new[lay.u] = np.where(active != 0, k.nu, 0.0)
         return QPStep(True, k.w_new.copy(), lam_x_new, ocp.lam_g_of_costates(k.costate), active, n_qp,
-                      "QP solved (riccati)")
+                      "QP solved (riccati)", max_tilt)
 
     def _conic_step(self, w: np.ndarray, p: np.ndarray, lam_x: np.ndarray, n_before: int = 0,
                     allow: bool = True) -> QPStep:
@@ -258,7 +258,7 @@ class SQPSolver:
         lam_x_new, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
         return QPStep(ok, w_new, lam_x_new, lam_a, ocp.active_from_multipliers(w_new, lam_x_new),
-                      n_before + max(n_qp, 0), status)
+                      n_before + max(n_qp, 0), status, float(np.max(np.abs(w_new[ocp.tilt_index]))))
 
     def describe(self) -> dict:
         out = {"qp_solver": self.settings.rti_qp_solver, "qp_stats": dict(self.stats)}
