@@ -44,8 +44,10 @@ from quadlib.control.nmpc.settings import (
 #: Names of the registered solver backends (registration order; the thesis's IPOPT first).
 BACKENDS = _names()
 
-__all__ = ["BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "MAX_HORIZON", "MIN_HORIZON", "NMPC", "OCP", "Q_TABLE_4_4",
-           "R_TABLE_4_4", "RTI_QP_SOLVERS", "STATE_RANGE", "TILT_STATES", "Backend", "BackendResult", "BufferedCall",
-           "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution", "RiccatiKernel",
-           "available_backends", "available_rti_qp_solvers", "compile_function", "jit_cache_dir", "register",
-           "shift_stages", "unwrap_yaw_reference"]
+__all__ = [
+    "BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "MAX_HORIZON", "MIN_HORIZON", "NMPC",
+    "OCP", "Q_TABLE_4_4", "R_TABLE_4_4", "RTI_QP_SOLVERS", "STATE_RANGE", "TILT_STATES", "Backend",
+    "BackendResult", "BufferedCall", "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution",
+    "RiccatiKernel", "available_backends", "available_rti_qp_solvers", "compile_function", "jit_cache_dir",
+    "register", "shift_stages", "unwrap_yaw_reference",
+]

@@ -73,7 +73,7 @@ class NMPCSolution:
 
 #: The states the NMPC solves for (its validated range): beyond these magnitudes a feedback state is
 #: treated like a non-finite one (counted failure, fallback) and a reference is rejected.  The solvers
-#: themselves are not safe there (measured: FATROP never returns from a 100 km position error).
+#: are not safe there (FATROP, for one, may never return from a 100 km position error).
 STATE_RANGE = {"position [m]": ((State.X, State.Y, State.Z), 1e4),
                "velocity [m/s]": ((State.XDOT, State.YDOT, State.ZDOT), 1e2),
                "roll [rad]": ((State.PHI,), np.pi),

@@ -16,8 +16,9 @@ with f the explicit-Euler discretisation (4.47) of the model (3.30) (or RK4, opt
 Soft tilt bounds (as acados' and do-mpc's soft constraints): a tilt may exceed the bound by s = S / rho,
 at the exact (L1) penalty rho s = S in the cost, rho = ``NMPCSettings.tilt_penalty`` [1/rad].  (The slack
 variables S are the penalty itself, so the cost's gradient in them is 1 and the solvers' gradient-based
-scaling of the cost is unchanged; with S = rho s and rho = 1e4 IPOPT scaled the whole cost by 1e-2.)  Whenever the hard problem is feasible and rho exceeds
-its tilt multipliers, the soft problem has the same solution (s = 0); when it is not (a feedback tilt
+scaling of the cost is unchanged; with the slacks in radians, a cost gradient of rho = 1e4 made IPOPT
+scale the whole cost by 1e-2 and stop less accurately.)  Whenever the hard problem is feasible and rho
+exceeds its tilt multipliers, the soft problem has the same solution (s = 0); when it is not (a feedback tilt
 beyond the bound, e.g. theta = 1.5 rad, makes |theta_1| > tilt_ref_max whatever U_0 is), the NLP stays
 feasible and its solution brings the tilt back within the bound as fast as the inputs allow.  The
 violation of a plan is reported (``NMPCSolution.tilt_violation``) and counted.
@@ -220,7 +221,7 @@ class OCP:
         return self.tracking_cost(X, U, self.parameters(p)[1]) + ca.sum1(ca.sum2(S))    # rho |excess| (see tilt)
 
     def constraints(self, w, p):
-        """g(w, p) in the layout's order [gap_0, init, tilt_0, gap_1, tilt_1, ...] (SX or MX, like :meth:`objective`)."""
+        """g(w, p) in the layout's order [gap_0, init, tilt_0, gap_1, tilt_1, ...] (SX or MX, see objective)."""
         X, U, S = self.stages(w)
         N = self.horizon
         F = self.f_d.map(N)(X[:, :N], U)                                       # f(X_j, U_j) = X_{j+1}

@@ -78,7 +78,7 @@ class SQPSolver:
         #: Merit function of the line search of the converging SQP iterations.
         self.merit = MeritFunction(ocp, settings.jit)
         #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
-        #: backtracking steps, NLPs handed to the backup solver, single-step calls iterated to convergence.
+        #: backtracking steps, NLPs handed to the backup solver, single-step (RTI) calls handed to it at a tilt bound.
         self.stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0, "backtracks": 0,
                       "nlp_backups": 0, "escalations": 0}
         self._backup = None
