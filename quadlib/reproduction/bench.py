@@ -39,7 +39,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc import BACKENDS, NMPC, THESIS_BACKEND, NMPCController, NMPCSettings, jit_cache_dir
+from quadlib.control.nmpc import (BACKENDS, MIN_HORIZON, NMPC, THESIS_BACKEND, NMPCController, NMPCSettings,
+                                  jit_cache_dir)
 from quadlib.core.io import atomic_write_text
 from quadlib.core.validate import positive, positive_int
 from quadlib.simulation.closed_loop import Result, run_closed_loop
@@ -114,7 +115,7 @@ def _solver_info(nmpc: NMPC) -> dict:
 def _order(backends) -> tuple[str, ...]:
     backends = tuple(dict.fromkeys(backends))
     for b in backends:
-        _settings(b, 1)                                   # validates the name
+        _settings(b, MIN_HORIZON)                         # validates the name
     return (THESIS_BACKEND,) + tuple(b for b in backends if b != THESIS_BACKEND)
 
 

@@ -44,6 +44,8 @@ class QPStep:
     active: np.ndarray | None
     qp_iterations: int
     status: str
+    #: largest |phi|, |theta| of the new plan's X_1..X_N [rad] (NaN when not known)
+    max_tilt: float = float("nan")
 
 
 class SQPSolver:
@@ -76,17 +78,23 @@ class SQPSolver:
         #: Merit function of the line search of the converging SQP iterations.
         self.merit = MeritFunction(ocp, settings.jit)
         #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
-        #: backtracking steps, NLPs handed to the backup solver.
+        #: backtracking steps, NLPs handed to the backup solver, single-step (RTI) calls handed to it at a tilt bound.
         self.stats = {"riccati_solves": 0, "conic_fallbacks": 0, "newton_steps_rejected": 0, "backtracks": 0,
-                      "nlp_backups": 0}
+                      "nlp_backups": 0, "escalations": 0}
         self._backup = None
         if settings.solver_options:                     # they are the backup's: check them now
             self._backup = registry.backend_class(BACKUP_BACKEND)(ocp, settings)
 
     # ---------------------------------------------------------------------------------------------
     def iterate(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None, converge: bool,
-                allow_conic: bool) -> BackendResult:
+                allow_conic: bool, escalate: bool = False) -> BackendResult:
         """SQP steps from ``warm`` (or the cold guess): one step, or until converged when ``converge``.
+
+        With ``escalate``, a single-step call whose QP step reaches a tilt bound (4.62) is solved by the
+        backup solver instead, warm-started from ``warm`` (counted in ``stats['escalations']``): one
+        Gauss-Newton step linearised far from the solution is not enough there (measured: the RTI lost
+        the vehicle from a 100 m error), and Gauss-Newton SQP iterations with the general QP solver did
+        not converge there within ``SQP_MAX_STEPS``.
 
         Converging iterations take exact-Hessian Newton steps if ``exact_hessian`` (Gauss-Newton whenever
         a Newton step is not a descent direction or does not contract), line search on an exact-penalty
@@ -109,11 +117,16 @@ class SQPSolver:
         qp_iter, status, converged, prev_step = 0, "not run", False, math.inf
         step, mu, ok = 0, 0.0, False
         try:
-            for step in range(1, max_steps + 1):
+            while step < max_steps:
+                step += 1
                 qp = self.qp_step(w, p, active, lam_g, lam_x, newton, allow_conic)
                 qp_iter += qp.qp_iterations
                 status, ok = qp.status, qp.ok
                 if not ok:
+                    break
+                if escalate and not converge and qp.max_tilt >= ocp.limits.tilt_ref_max - AS_TOL:
+                    self.stats["escalations"] += 1
+                    converge = True                      # not converged: the backup solves this period
                     break
                 dw = qp.w - w
                 w_scale = 1.0 + float(np.max(np.abs(w)))
@@ -146,7 +159,7 @@ class SQPSolver:
             ok, error = False, exc
         if converge and not converged:
             # exactness first: the backup interior-point solver, warm-started from the SQP iterate
-            start = Iterate(w, lam_x, lam_g) if step > 1 else None
+            start = Iterate(w, lam_x, lam_g) if step > 1 or warm is not None else None
             res = self._backup_solve(p, x0, start)
             res.iterations += step
             res.qp_iterations = qp_iter
@@ -215,13 +228,14 @@ class SQPSolver:
             active[add_lo], active[add_hi], active[drop] = -1, 1, 0
         if not settled:
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
-        if np.max(np.abs(k.w_new[ocp.tilt_index])) > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active
+        max_tilt = float(np.max(np.abs(k.w_new[ocp.tilt_index])))
+        if max_tilt > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active: the general QP
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
         lam_x_new = np.zeros(lay.n_w)
         if not free.all():
             lam_x_new[lay.u] = np.where(active != 0, k.nu, 0.0)
         return QPStep(True, k.w_new.copy(), lam_x_new, ocp.lam_g_of_costates(k.costate), active, n_qp,
-                      "QP solved (riccati)")
+                      "QP solved (riccati)", max_tilt)
 
     def _conic_step(self, w: np.ndarray, p: np.ndarray, lam_x: np.ndarray, n_before: int = 0,
                     allow: bool = True) -> QPStep:
@@ -244,7 +258,7 @@ class SQPSolver:
         lam_x_new, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
         return QPStep(ok, w_new, lam_x_new, lam_a, ocp.active_from_multipliers(w_new, lam_x_new),
-                      n_before + max(n_qp, 0), status)
+                      n_before + max(n_qp, 0), status, float(np.max(np.abs(w_new[ocp.tilt_index]))))
 
     def describe(self) -> dict:
         out = {"qp_solver": self.settings.rti_qp_solver, "qp_stats": dict(self.stats)}
@@ -276,12 +290,13 @@ class SQPBackend(Backend):
     Subclasses set ``exact_hessian`` (Newton QPs), ``converge_every_call`` (iterate every call to
     convergence, else only the first, initialising call; later calls take one step) and
     ``conic_fallback`` (a QP the Riccati solver cannot handle goes to the general QP solver; otherwise the
-    NLP goes to the backup solver).
+    NLP goes to the backup solver) and ``escalate_at_tilt_bound`` (see :meth:`SQPSolver.iterate`).
     """
 
     exact_hessian: ClassVar[bool]
     converge_every_call: ClassVar[bool]
     conic_fallback: ClassVar[bool]
+    escalate_at_tilt_bound: ClassVar[bool] = False
 
     def __init__(self, ocp: OCP, settings: NMPCSettings) -> None:
         super().__init__(ocp, settings)
@@ -303,7 +318,8 @@ class SQPBackend(Backend):
 
     def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
         converge = warm is None or self.converge_every_call
-        return self.solver.iterate(p, x0, warm, converge, allow_conic=self.conic_fallback)
+        return self.solver.iterate(p, x0, warm, converge, allow_conic=self.conic_fallback,
+                                   escalate=self.escalate_at_tilt_bound)
 
     def describe(self) -> dict:
         return self.solver.describe()
