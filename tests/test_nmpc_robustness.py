@@ -203,3 +203,30 @@ def test_no_backend_returns_a_non_finite_or_unbounded_input(short_nmpcs, backend
         assert np.all(np.isfinite(sol.u)), (sol.status, sol.u)
         assert np.all(sol.u >= LIM.u_min) and np.all(sol.u <= LIM.u_max), sol.u
         assert LIM.thrust_min <= sol.u[0] <= LIM.thrust_max
+
+
+# --- a solve that never returns -----------------------------------------------------------------------------
+
+def test_a_solve_that_never_returns_is_stopped_by_the_watchdog(monkeypatch):
+    """FATROP 1.1.8 can loop forever on far-off-nominal problems; isolated backends run in a child process
+    and a call that has not returned after ``solve_timeout`` kills the child and counts as a failure."""
+    import os
+    from pathlib import Path
+
+    from quadlib.control.nmpc.ocp import OCP
+    from quadlib.vehicle.params import InputLimits, QuadParams
+
+    here = str(Path(__file__).parent)                       # the child imports tests/hanging_backend.py
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")])))
+    monkeypatch.syspath_prepend(here)
+    from hanging_backend import HangingIpopt
+
+    settings = NMPCSettings(horizon=5, backend="ipopt")
+    ocp = OCP(settings, QuadParams(), InputLimits())
+    backend = HangingIpopt(ocp, settings)
+    x0 = chapter4_reference().states(np.array([0.0]))[0]
+    p = ocp.parameter_vector(x0, np.zeros(ocp.layout.p_ref.shape))
+    for n in (1, 2):                                        # the second call starts a new child, and is stopped too
+        result = backend.solve(p, x0, None)
+        assert not result.success and "did not return within 2 s (stopped)" in result.detail
+        assert backend.stats["timeouts"] == n and backend._remote._proc is None

@@ -1,0 +1,18 @@
+"""A solver backend whose solve never returns (imported by the watchdog test and by its child process)."""
+from __future__ import annotations
+
+import time
+
+from quadlib.control.nmpc.backends.ipopt import IpoptBackend
+
+
+class HangingIpopt(IpoptBackend):
+    """IPOPT in a watched child process, except that the child's solve sleeps for an hour (not registered)."""
+
+    isolate = True
+    solve_timeout = 2.0
+
+    def solve_raw(self, warm, args):
+        if self._remote is None:        # in the child: hang like FATROP in its restoration phase
+            time.sleep(3600)
+        return super().solve_raw(warm, args)
