@@ -22,7 +22,7 @@ def _reproduce(args) -> int:
     from quadlib.reproduction.pipeline import NotebookExecutionError, reproduce, resolve_folders
     from quadlib.reproduction.publish import OutputBusyError
 
-    logging.basicConfig(level=logging.WARNING, format="[reproduce] %(message)s", stream=sys.stderr)
+    logging.basicConfig(level=logging.WARNING, format="[reproduce] %(message)s", handlers=[_CurrentStream("stderr")])
     for name in ("quadlib.reproduction.pipeline", "quadlib.reproduction.publish"):
         logging.getLogger(name).setLevel(logging.INFO)
     # nbconvert warns on every report that the notebooks' figures carry no alternative text (it supplies one)
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
     if args.command == "bench":
-        _show_library_messages(sys.stdout)               # the benchmark's report
+        _show_library_messages("stdout")               # the benchmark's report
         if args.only == "study":
             from quadlib.reproduction.bench import study_main
 
@@ -97,13 +97,29 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-def _show_library_messages(stream) -> None:
-    """Show the library's INFO messages (it logs, it does not print) on ``stream``, once."""
-    import logging
+class _CurrentStream(logging.StreamHandler):
+    """A handler writing to whatever ``sys.stdout`` / ``sys.stderr`` is when a message is emitted (not the
+    stream object of the moment it was made: a caller that swaps the streams, e.g. pytest's capture, may
+    close the old one)."""
 
+    def __init__(self, name: str) -> None:
+        self.stream_name = name
+        super().__init__()
+
+    @property
+    def stream(self):
+        return getattr(sys, self.stream_name)
+
+    @stream.setter
+    def stream(self, value) -> None:              # logging.StreamHandler.__init__ sets it; always current
+        pass
+
+
+def _show_library_messages(stream_name: str) -> None:
+    """Show the library's INFO messages (it logs, it does not print) on ``sys.<stream_name>``, once."""
     logger = logging.getLogger("quadlib")
     if not any(getattr(h, "quadlib_cli", False) for h in logger.handlers):
-        handler = logging.StreamHandler(stream)
+        handler = _CurrentStream(stream_name)
         handler.setFormatter(logging.Formatter("%(message)s"))
         handler.quadlib_cli = True
         logger.addHandler(handler)
@@ -122,7 +138,7 @@ def _study(args) -> int:
         if not args.list:
             print("error: name a study (above), e.g. python -m quadlib study formation --quick", file=sys.stderr)
         return 0 if args.list else 2
-    _show_library_messages(sys.stderr)                   # the study's progress messages
+    _show_library_messages("stderr")                   # the study's progress messages
     try:
         report = run_study(get_study(args.name, quick=args.quick), args.output, scheduler=args.scheduler,
                            n_workers=args.workers,

@@ -412,3 +412,30 @@ def test_the_autogroup_probe_survives_a_missing_or_empty_proc_file(tmp_path):
     assert _autogroup(tmp_path) is None
     (tmp_path / "self/autogroup").write_text("/autogroup-463 nice 0\n")
     assert _autogroup(tmp_path) == "/autogroup-463"
+
+
+def test_the_cli_log_handler_writes_to_the_current_stderr_not_a_closed_one(monkeypatch):
+    """CI printed 'Logging error ... I/O operation on closed file': the handler kept the stream of the test
+    that first ran the CLI (pytest's capture, closed afterwards)."""
+    import io
+    import logging
+    import sys
+
+    from quadlib import cli
+
+    logger = logging.getLogger("quadlib")
+    before, level = list(logger.handlers), logger.level
+    first = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", first)
+    try:
+        cli._show_library_messages("stderr")
+        first.close()
+        second = io.StringIO()
+        monkeypatch.setattr(sys, "stderr", second)
+        logging.getLogger("quadlib.simulation.studies").info("study x: 3 runs to do")
+        assert second.getvalue() == "study x: 3 runs to do\n"
+    finally:
+        for h in logger.handlers[:]:
+            if h not in before:
+                logger.removeHandler(h)
+        logger.setLevel(level)
