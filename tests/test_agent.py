@@ -50,8 +50,10 @@ def test_nmpc_followers_read_their_guidance_as_a_reference():
 
 
 def test_the_formation_reference_covers_only_the_current_horizon():
-    from quadlib.simulation.formation.followers import FollowerGuidance
-    guidance = FollowerGuidance(None, (-1.0, -1.0), (1.0, 1.0, 1.0), 0.0, 0.05, rows=11, use_prediction=False,
+    from quadlib.formation.geometry import FormationGeometry
+    from quadlib.simulation.formation.followers import FollowerGuidance, FormationSlots
+    slots = FormationSlots(FormationGeometry(offsets=((-1.0, -1.0),)))
+    guidance = FollowerGuidance(None, slots, 0, (1.0, 1.0, 1.0), 0.0, 0.05, rows=11, use_prediction=False,
                                 injector=None, x_ref=None, v_ref=None, errors=None)
     with pytest.raises(ValueError, match=r"covers the 11 samples of the current horizon, asked for times of "
                                          r"shape \(\)"):

@@ -38,6 +38,7 @@ from quadlib.control.nmpc.settings import (
     R_TABLE_4_4,
     RTI_QP_SOLVERS,
     NMPCSettings,
+    NeighbourAvoidance,
     available_rti_qp_solvers,
 )
 
@@ -50,6 +51,7 @@ __all__ = [
     "BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "MAX_HORIZON", "MIN_HORIZON", "NMPC",
     "OCP", "Q_TABLE_4_4", "R_TABLE_4_4", "RTI_QP_SOLVERS", "STATE_RANGE", "THESIS_BACKEND", "TILT_STATES", "Backend",
     "BackendResult", "BufferedCall", "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution",
+    "NeighbourAvoidance",
     "RiccatiKernel", "available_backends", "available_rti_qp_solvers", "compile_function", "jit_cache_dir",
     "register", "shift_stages", "unwrap_yaw_reference",
 ]

@@ -12,7 +12,9 @@ class NMPCController:
     """Closed-loop wrapper of :class:`NMPC` implementing the :mod:`quadlib.simulation.closed_loop` controller protocol.
 
     At time ``t`` [s] the reference horizon is ``reference.states(t + T * arange(N+1))`` (R_X(k) of
-    (4.38), T = ``nmpc.settings.dt``), the NLP is solved and the first control is returned.
+    (4.38), T = ``nmpc.settings.dt``), the NLP is solved and the first control is returned.  A reference with
+    a ``neighbour_positions`` attribute (a formation follower's guidance) also hands the neighbours' predicted
+    positions to an NMPC with neighbour avoidance.
 
     After each call, :attr:`last_info` holds ``solve_time`` [s], ``iterations``, ``success``, ``fallback``,
     ``cost`` and ``prediction`` (the (N+1, 12) matrix P_X(k) of (4.36)), so that ``Result.info`` stacks
@@ -43,7 +45,7 @@ class NMPCController:
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
         x_ref = self.reference.states(float(t) + self._offsets)
-        sol = self.nmpc.solve(x, x_ref)
+        sol = self.nmpc.solve(x, x_ref, getattr(self.reference, "neighbour_positions", None))
         self.predictions.append(sol.X)
         self.solutions.append(sol)
         self.last_info = {"solve_time": sol.solve_time, "iterations": sol.iterations, "success": sol.success,

@@ -160,7 +160,7 @@ class NMPC:
         return self.ocp.cost(w, p)
 
     # --- solve --------------------------------------------------------------------------------------------
-    def solve(self, x0, x_ref) -> NMPCSolution:
+    def solve(self, x0, x_ref, neighbours=None) -> NMPCSolution:
         """Solve the NLP (4.53) for feedback state ``x0`` (12,) and reference ``x_ref`` (N+1, 12).
 
         ``x_ref`` row j is X^ref(k+j) of (4.38); its yaw is unwrapped onto the current yaw
@@ -168,7 +168,8 @@ class NMPC:
         treated as a solver failure (fallback, counted); a wrongly shaped, non-finite or out-of-range
         reference raises ``ValueError``.  The reported
         ``solve_time`` is the wall time of this whole call (checks, warm start, solver, result), the same
-        measure for every backend.
+        measure for every backend.  ``neighbours``: the neighbours' predicted positions of an NMPC with
+        neighbour avoidance (:meth:`quadlib.control.nmpc.ocp.OCP.parameter_vector`).
         """
         t_start = time.perf_counter()
         N = self.settings.horizon
@@ -187,7 +188,7 @@ class NMPC:
         if bad := out_of_range(x0):
             return self._fallback(shifted, x0, BackendResult(False, f"feedback state out of range: {bad}", 0, None),
                                   t_start)
-        p = self.ocp.parameter_vector(x0, unwrap_yaw_reference(x_ref, x0[State.PSI]))
+        p = self.ocp.parameter_vector(x0, unwrap_yaw_reference(x_ref, x0[State.PSI]), neighbours)
         try:
             res = self.backend.solve(p, x0, shifted if self.settings.warm_start else None)
         except RuntimeError as exc:  # a backend should catch its solver's errors; this is the safety net

@@ -84,12 +84,18 @@ class NLPLayout:
     ---------------------------
     x : (N+1, 12) positions of X_j in the decision vector w
     u : (N, 4) positions of U_j in w
-    s : (N, 2) positions of the tilt slacks S_j (of X_{j+1}: phi, theta; in penalty units) in w
+    s : (N, 2 + M) positions of all slacks of stage j in w (penalty units): the tilt slacks S_j (of X_{j+1}:
+        phi, theta; :attr:`s_tilt`) then the M neighbour-distance slacks D_j (:attr:`s_dist`; M = 0 without
+        neighbour avoidance)
     g_init : (12,) rows of ``X_0 - X(k)`` in g
     g_gap : (N, 12) rows of ``X_{j+1} - f(X_j, U_j)`` in g
     g_tilt : (N, 4) rows ``[phi, theta] - S_j / rho`` (upper bounds) then ``+ S_j / rho`` (lower) of X_{j+1}
+    g_dist : (N, M) rows ``a_m (||r(X_{j+1}) - q_{m,j+1}||^2 - d_min^2) + D_{j,m} / rho_d`` (>= 0), see
+        :mod:`quadlib.control.nmpc.ocp` (neighbour avoidance)
     p_x0 : (12,) positions of X(k) in the parameter vector p
     p_ref : (N+1, 12) positions of Xref_j in p
+    p_nb : (N, M, 3) positions of neighbour m's predicted position q_{m,j+1} [m] in p
+    p_active : (M,) positions of the activity flags a_m (1 = a neighbour, 0 = an unused row) in p
     """
 
     x: np.ndarray
@@ -100,23 +106,45 @@ class NLPLayout:
     g_tilt: np.ndarray
     p_x0: np.ndarray
     p_ref: np.ndarray
+    g_dist: np.ndarray
+    p_nb: np.ndarray
+    p_active: np.ndarray
 
     @classmethod
-    def stagewise(cls, horizon: int) -> NLPLayout:
-        """The layout of the module docstring for N = ``horizon``."""
-        N, nx, nu, ns, nt = horizon, N_STATES, N_INPUTS, N_SLACKS, 2 * N_SLACKS
+    def stagewise(cls, horizon: int, neighbours: int = 0) -> NLPLayout:
+        """The layout of the module docstring for N = ``horizon`` and M = ``neighbours`` avoided neighbours."""
+        N, M, nx, nu, nt = horizon, neighbours, N_STATES, N_INPUTS, 2 * N_SLACKS
+        ns, nc = N_SLACKS + M, nt + M                                 # slacks / path rows per stage
         start = (nx + nu + ns) * np.arange(N + 1)                     # stage j of w starts here
-        g_start = np.concatenate([[0], nx + nx + nt + (nx + nt) * np.arange(N - 1)])   # gap_j in g
+        g_start = np.concatenate([[0], nx + nx + nc + (nx + nc) * np.arange(N - 1)])   # gap_j in g
         g_gap = g_start[:, None] + np.arange(nx)
         g_tilt = g_gap[:, -1:] + 1 + np.arange(nt)
         g_tilt[0] += nx                                               # after init in stage 0
+        n_ref = nx * (N + 2)
         return cls(x=start[:, None] + np.arange(nx), u=start[:N, None] + nx + np.arange(nu),
                    s=start[:N, None] + nx + nu + np.arange(ns), g_init=nx + np.arange(nx), g_gap=g_gap,
-                   g_tilt=g_tilt, p_x0=np.arange(nx), p_ref=nx + np.arange(nx * (N + 1)).reshape(N + 1, nx))
+                   g_tilt=g_tilt, p_x0=np.arange(nx), p_ref=nx + np.arange(nx * (N + 1)).reshape(N + 1, nx),
+                   g_dist=g_tilt[:, -1:] + 1 + np.arange(M), p_nb=n_ref + np.arange(N * M * 3).reshape(N, M, 3),
+                   p_active=n_ref + N * M * 3 + np.arange(M))
 
     @property
     def horizon(self) -> int:
         return self.u.shape[0]
+
+    @property
+    def neighbours(self) -> int:
+        """M, the number of neighbours whose predicted positions the plan keeps away from (0: no avoidance)."""
+        return self.g_dist.shape[1]
+
+    @property
+    def s_tilt(self) -> np.ndarray:
+        """(N, 2) positions of the tilt slacks S_j in w."""
+        return self.s[:, :N_SLACKS]
+
+    @property
+    def s_dist(self) -> np.ndarray:
+        """(N, M) positions of the neighbour-distance slacks D_j in w."""
+        return self.s[:, N_SLACKS:]
 
     @property
     def n_w(self) -> int:
@@ -129,7 +157,7 @@ class NLPLayout:
 
     @property
     def n_g(self) -> int:
-        return self.g_init.size + self.g_gap.size + self.g_tilt.size
+        return self.g_init.size + self.g_gap.size + self.g_tilt.size + self.g_dist.size
 
     @property
     def n_g_equality(self) -> int:
@@ -138,7 +166,7 @@ class NLPLayout:
 
     @property
     def n_p(self) -> int:
-        return self.p_x0.size + self.p_ref.size
+        return self.p_x0.size + self.p_ref.size + self.p_nb.size + self.p_active.size
 
     @cached_property
     def costate(self) -> np.ndarray:
@@ -148,8 +176,8 @@ class NLPLayout:
     @property
     def stage_sizes(self) -> dict[str, list[int]]:
         """Stage structure (FATROP/HPIPM 'manual' structure): nx, nu, ng per stage 0..N."""
-        N, nt = self.horizon, self.g_tilt.shape[1]
-        return {"N": N, "nx": [N_STATES] * (N + 1), "nu": [N_INPUTS + N_SLACKS] * N + [0],
+        N, nt = self.horizon, self.g_tilt.shape[1] + self.neighbours
+        return {"N": N, "nx": [N_STATES] * (N + 1), "nu": [N_INPUTS + self.s.shape[1]] * N + [0],
                 "ng": [N_STATES + nt] + [nt] * (N - 1) + [0]}
 
 
@@ -175,7 +203,8 @@ class OCP:
         self.f_d = discrete_dynamics(params, settings.dt, settings.integrator, 1)
         self.u_ref = hover_input(params) if settings.input_reference == "hover" else np.zeros(N_INPUTS)
         self.u_hover = np.clip(hover_input(params), limits.u_min, limits.u_max)
-        self.layout = lay = NLPLayout.stagewise(N)
+        self.avoidance = settings.avoidance
+        self.layout = lay = NLPLayout.stagewise(N, 0 if settings.avoidance is None else settings.avoidance.neighbours)
 
         x, u, xr = ca.SX.sym("x", N_STATES), ca.SX.sym("u", N_INPUTS), ca.SX.sym("xr", N_STATES)
         e, v = x - xr, u - ca.DM(self.u_ref)                               # u_ref = 0 in (4.40)
@@ -195,20 +224,30 @@ class OCP:
 
     # --- the stage layout, derived here only --------------------------------------------------------------
     def stages(self, w):
-        """(X (12, N+1), U (4, N), S (2, N)) of a stage-wise decision vector (CasADi SX/MX), columns = stages."""
+        """(X (12, N+1), U (4, N), S (2 + M, N)) of a stage-wise decision vector (CasADi SX/MX), columns = stages;
+        S holds the tilt slacks (rows 0, 1) and the M neighbour-distance slacks."""
         N, nx, nu = self.horizon, N_STATES, N_INPUTS
-        width = nx + nu + N_SLACKS
+        width = nx + nu + self.layout.s.shape[1]
         Z = ca.reshape(w[:width * N], width, N)
         return ca.horzcat(Z[:nx, :], w[width * N:]), Z[nx:nx + nu, :], Z[nx + nu:, :]
 
     def join(self, X, U, S):
-        """The decision vector of stage matrices X (12, N+1), U (4, N), S (2, N): inverse of :meth:`stages`."""
+        """The decision vector of stage matrices X (12, N+1), U (4, N), S (2 + M, N): inverse of :meth:`stages`."""
         N = self.horizon
         return ca.vertcat(ca.vec(ca.vertcat(X[:, :N], U, S)), X[:, N])
 
     def parameters(self, p):
         """(X(k) (12,), R_X(k) (12, N+1)) of a parameter vector (CasADi), column j = Xref_j."""
-        return p[:N_STATES], ca.reshape(p[N_STATES:], N_STATES, self.horizon + 1)
+        N = self.horizon
+        return p[:N_STATES], ca.reshape(p[N_STATES:N_STATES * (N + 2)], N_STATES, N + 1)
+
+    def neighbour_parameters(self, p):
+        """([Q_m (3, N) for m < M], a (M,)) of a parameter vector (CasADi): column j of Q_m is neighbour m's
+        predicted position q_{m,j+1} [m] at the time of X_{j+1}; a_m its activity flag."""
+        N, M = self.horizon, self.layout.neighbours
+        start = N_STATES * (N + 2)                                # p = [X(k), R_X(k), q (N, M, 3), a (M,)]
+        block = ca.reshape(p[start:start + 3 * M * N], 3 * M, N)   # column j: q_{0,j+1}, q_{1,j+1}, ...
+        return [block[3 * m:3 * m + 3, :] for m in range(M)], p[start + 3 * M * N:start + 3 * M * N + M]
 
     def tracking_cost(self, X, U, XR):
         """J_N of (4.42): the stage cost (4.40) summed over j = 0..N-1 (no terminal term), CasADi."""
@@ -227,17 +266,30 @@ class OCP:
         F = self.f_d.map(N)(X[:, :N], U)                                       # f(X_j, U_j) = X_{j+1}
         gaps = X[:, 1:] - F                                                    # (4.48), FATROP sign
         tilt = F[list(TILT_STATES), :]
-        excess = S / self.settings.tilt_penalty          # S is the penalty rho s itself: unit gradient in f
+        excess = S[:N_SLACKS, :] / self.settings.tilt_penalty   # S is the penalty rho s itself: unit gradient
         soft = ca.vertcat(tilt - excess, tilt + excess)                        # (4.62), soft
-        return ca.vertcat(gaps[:, 0], X[:, 0] - self.parameters(p)[0], soft[:, 0],     # (4.49) first row
-                          ca.vec(ca.vertcat(gaps[:, 1:], soft[:, 1:])))
+        path = ca.vertcat(soft, self.distance_rows(F, S[N_SLACKS:, :], p))    # + neighbour avoidance (if any)
+        return ca.vertcat(gaps[:, 0], X[:, 0] - self.parameters(p)[0], path[:, 0],     # (4.49) first row
+                          ca.vec(ca.vertcat(gaps[:, 1:], path[:, 1:])))
+
+    def distance_rows(self, F, D, p):
+        """(M, N) soft neighbour-distance rows a_m (||r_{j+1} - q_{m,j+1}||^2 - d_min^2) + D_{m,j} / rho_d (>= 0),
+        r_{j+1} the position of F[:, j] = X_{j+1}, in squared metres (see the module docstring)."""
+        if self.avoidance is None:
+            return ca.DM.zeros(0, self.horizon)
+        Q, active = self.neighbour_parameters(p)
+        r = F[[State.X, State.Y, State.Z], :]
+        d2 = self.avoidance.min_distance ** 2
+        rows = [active[m] * (ca.sum1((r - Q[m]) ** 2) - d2) for m in range(len(Q))]
+        return ca.vertcat(*rows) + D / self.avoidance.penalty
 
     def _check_layout(self, w, p, g) -> None:
         """Sizes and index maps against the symbols (no blind slicing); sparse, so memory grows with N."""
         lay, N, nx, nu = self.layout, self.horizon, N_STATES, N_INPUTS
-        check_size("decision vector w", w.shape, (nu * N + nx * (N + 1) + N_SLACKS * N, 1))   # 4.3.4 + slacks
-        check_size("constraints g", g.shape, (nx * (N + 1) + 2 * N_SLACKS * N, 1))
-        check_size("parameters p", p.shape, (nx * (N + 2), 1))
+        M = lay.neighbours
+        check_size("decision vector w", w.shape, (nu * N + nx * (N + 1) + (N_SLACKS + M) * N, 1))   # 4.3.4 + slacks
+        check_size("constraints g", g.shape, (nx * (N + 1) + (2 * N_SLACKS + M) * N, 1))
+        check_size("parameters p", p.shape, (nx * (N + 2) + 3 * M * N + M, 1))
         check_size("layout n_w", (lay.n_w,), (w.shape[0],))
         check_size("layout n_g", (lay.n_g,), (g.shape[0],))
 
@@ -250,6 +302,10 @@ class OCP:
         if not all(np.array_equal(positions(M, p, lay.n_p), idx.ravel())
                    for M, idx in zip(self.parameters(p), (lay.p_x0, lay.p_ref))):
             raise AssertionError("NMPC layout: index maps of the parameter vector do not match p")
+        Q, active = self.neighbour_parameters(p)
+        if not (all(np.array_equal(positions(Q[m], p, lay.n_p), lay.p_nb[:, m].ravel()) for m in range(M))
+                and np.array_equal(positions(active, p, lay.n_p), lay.p_active)):
+            raise AssertionError("NMPC layout: index maps of the neighbour parameters do not match p")
         jac = ca.Function("jac_probe", [w, p], [ca.jacobian(g, w)])(np.zeros(lay.n_w), np.zeros(lay.n_p))
 
         def block(rows, cols):
@@ -260,8 +316,11 @@ class OCP:
                    [(lay.g_init, lay.x[0])] + [(lay.g_gap[j], lay.x[j + 1]) for j in range(N)]):
             raise AssertionError("NMPC layout: constraint rows do not have +I on the states they close")
         slack_sign = np.vstack([-np.eye(N_SLACKS), np.eye(N_SLACKS)]) / self.settings.tilt_penalty
-        if not all(np.array_equal(block(lay.g_tilt[j], lay.s[j]), slack_sign) for j in range(N)):
+        if not all(np.array_equal(block(lay.g_tilt[j], lay.s_tilt[j]), slack_sign) for j in range(N)):
             raise AssertionError("NMPC layout: tilt rows do not hold -s (upper) and +s (lower) of their slacks")
+        if M and not all(np.array_equal(block(lay.g_dist[j], lay.s_dist[j]), np.eye(M) / self.avoidance.penalty)
+                         for j in range(N)):
+            raise AssertionError("NMPC layout: distance rows do not hold +D / rho_d of their slacks")
 
     def _build_bounds(self) -> None:
         lay, lim = self.layout, self.limits
@@ -269,13 +328,14 @@ class OCP:
         ubw = np.full(lay.n_w, np.inf)
         lbw[lay.u] = lim.u_min                                               # (4.61)
         ubw[lay.u] = lim.u_max
-        lbw[lay.s] = 0.0                                                     # slacks of (4.62) >= 0
+        lbw[lay.s] = 0.0                                                     # slacks >= 0 (tilt, distance)
         self.lbw, self.ubw = lbw, ubw
         self.lbg = np.zeros(lay.n_g)                                         # G_2(W) = 0 (4.49)
         self.ubg = np.zeros(lay.n_g)
         half = N_SLACKS
         self.ubg[lay.g_tilt[:, :half]], self.lbg[lay.g_tilt[:, :half]] = lim.tilt_ref_max, -np.inf   # (4.62)
         self.lbg[lay.g_tilt[:, half:]], self.ubg[lay.g_tilt[:, half:]] = -lim.tilt_ref_max, np.inf
+        self.ubg[lay.g_dist] = np.inf                                        # distance rows >= 0
         for name, arr, n in (("lbx", lbw, lay.n_w), ("ubx", ubw, lay.n_w), ("lbg", self.lbg, lay.n_g),
                              ("ubg", self.ubg, lay.n_g)):
             check_size(name, arr.shape, (n,))
@@ -293,14 +353,32 @@ class OCP:
         w[self.layout.x] = x0
         w[self.layout.u] = self.u_hover
         excess = np.maximum(0.0, np.abs(np.asarray(x0)[list(TILT_STATES)]) - self.limits.tilt_ref_max)
-        w[self.layout.s] = self.settings.tilt_penalty * excess
+        w[self.layout.s_tilt] = self.settings.tilt_penalty * excess
         return w
 
-    def parameter_vector(self, x0: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
-        """p = [X(k), Xref_0, ..., Xref_N] through the layout's index maps."""
-        p = np.empty(self.layout.n_p)
-        p[self.layout.p_x0] = x0
-        p[self.layout.p_ref] = x_ref
+    def parameter_vector(self, x0: np.ndarray, x_ref: np.ndarray, neighbours=None) -> np.ndarray:
+        """p = [X(k), Xref_0, ..., Xref_N(, q, a)] through the layout's index maps.
+
+        ``neighbours`` (avoidance only): ``(positions, active)`` with positions (M', N+1, 3) [m] the
+        neighbours' predicted positions at t_k + jT (row 0, the present, is not constrained) and active (M',)
+        booleans, M' <= M (missing rows are inactive); ``None``: no neighbour is active.
+        """
+        lay = self.layout
+        p = np.zeros(lay.n_p)
+        p[lay.p_x0] = x0
+        p[lay.p_ref] = x_ref
+        if neighbours is not None:
+            if lay.neighbours == 0:
+                raise ValueError("neighbours given, but this NMPC has no neighbour avoidance "
+                                 "(NMPCSettings.avoidance is None)")
+            q, active = np.asarray(neighbours[0], float), np.asarray(neighbours[1], bool)
+            n, N = q.shape[0], self.horizon
+            if q.shape != (n, N + 1, 3) or active.shape != (n,) or n > lay.neighbours:
+                raise ValueError(f"neighbours must be (positions (M, N+1, 3) = (M, {N + 1}, 3) [m], active (M,)) "
+                                 f"with M <= {lay.neighbours}, got shapes {q.shape}, {active.shape}")
+            q = np.where(active[:, None, None], q, 0.0)         # inactive rows carry no (maybe NaN) data
+            p[lay.p_nb[:, :n]] = q[:, 1:].transpose(1, 0, 2)
+            p[lay.p_active[:n]] = active
         return p
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

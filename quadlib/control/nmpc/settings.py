@@ -36,6 +36,36 @@ TILT_PENALTY = 1e4
 _OPTION_SCALARS = (bool, int, float, str, np.integer, np.floating)
 
 
+#: Default exact-penalty weight of the soft neighbour-distance constraints [1/m^2] (see NeighbourAvoidance).
+DISTANCE_PENALTY = 1e3
+
+
+@dataclass(frozen=True)
+class NeighbourAvoidance:
+    """Soft minimum distance of the NMPC's plan to its neighbours' predicted trajectories (beyond the thesis).
+
+    Every planned position r_{j+1} (j = 0..N-1) keeps ||r_{j+1} - q_{m,j+1}|| >= ``min_distance`` from each of
+    up to ``neighbours`` predicted neighbour positions q_m, which enter the NLP as parameters (one build serves
+    every period); the constraint is soft, in squared metres, with an exact L1 penalty (as the tilt bounds),
+    so the NLP stays feasible (:mod:`quadlib.control.nmpc.ocp`).
+
+    Attributes
+    ----------
+    neighbours : M, how many neighbour trajectories the NLP holds (>= 1; unused rows are switched off)
+    min_distance : d_min [m], > 0
+    penalty : exact-penalty weight rho_d [1/m^2] on the violation d_min^2 - ||r - q||^2, > 0
+    """
+
+    neighbours: int
+    min_distance: float
+    penalty: float = DISTANCE_PENALTY
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "neighbours", positive_int("NeighbourAvoidance.neighbours", self.neighbours))
+        object.__setattr__(self, "min_distance", positive("NeighbourAvoidance.min_distance", self.min_distance))
+        object.__setattr__(self, "penalty", positive("NeighbourAvoidance.penalty", self.penalty))
+
+
 def available_rti_qp_solvers() -> tuple[str, ...]:
     """QP solvers of :data:`RTI_QP_SOLVERS` usable with the installed CasADi."""
     return tuple(q for q in RTI_QP_SOLVERS if q == "riccati" or ca.has_conic(q))
@@ -91,6 +121,10 @@ class NMPCSettings:
         for ``'ipopt'`` (and the IPOPT backup of ``'rti'``/``'sqp'``), to FATROP for ``'fatrop'``.  Values
         must be bool, int, float, str or lists of these; names the solver does not know are rejected when
         the NMPC is built.
+    avoidance : :class:`NeighbourAvoidance` (soft minimum distance to neighbours' predicted trajectories) or
+        ``None`` (default, the thesis's NLP).  The Riccati QP solver handles input bounds only, so with
+        avoidance the RTI/SQP backends need a general QP solver (``rti_qp_solver`` of
+        :data:`CONIC_QP_SOLVERS`)
     """
 
     dt: float = 0.05
@@ -108,6 +142,7 @@ class NMPCSettings:
     jit: bool = True
     tilt_penalty: float = TILT_PENALTY
     solver_options: dict = field(default_factory=dict)
+    avoidance: NeighbourAvoidance | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dt", positive("NMPCSettings.dt", self.dt))
@@ -138,6 +173,14 @@ class NMPCSettings:
         object.__setattr__(self, "tilt_penalty", positive("NMPCSettings.tilt_penalty", self.tilt_penalty))
         object.__setattr__(self, "solver_options", solver_options("NMPCSettings.solver_options",
                                                                   self.solver_options))
+        if self.avoidance is not None:
+            if not isinstance(self.avoidance, NeighbourAvoidance):
+                raise ValueError(f"NMPCSettings.avoidance must be a NeighbourAvoidance or None, "
+                                 f"got {type(self.avoidance).__name__}")
+            if self.backend in ("rti", "sqp") and self.rti_qp_solver == "riccati":
+                raise ValueError("NMPCSettings.avoidance needs a QP solver that handles path constraints: with "
+                                 f"backend={self.backend!r}, rti_qp_solver must be one of {list(CONIC_QP_SOLVERS)}, "
+                                 "got 'riccati' (the Riccati kernel keeps input bounds only)")
         registry.backend_class(self.backend).check_settings(self)
 
     @property

@@ -10,12 +10,20 @@ import numpy as np
 
 from quadlib.control.pd import CascadePD
 from quadlib.formation.follower_pd import FollowerPD
-from quadlib.formation.geometry import formation_error, relative_position
+from quadlib.formation.geometry import desired_position, formation_error, relative_position
 from quadlib.simulation.agent import Agent, Controller, Fleet, Trace, check_memory
-from quadlib.simulation.formation.followers import FollowerGuidance, PDFollowerController
+from quadlib.simulation.formation.election import Supervisor
+from quadlib.simulation.formation.followers import (
+    POSITION,
+    ElectedReference,
+    FollowerGuidance,
+    FormationSlots,
+    NeighbourBoard,
+    PDFollowerController,
+)
 from quadlib.simulation.formation.result import NOT_NMPC, FormationResult
 from quadlib.simulation.formation.scenario import FormationScenario
-from quadlib.vehicle.model import N_INPUTS, N_STATES, State, plant_substeps
+from quadlib.vehicle.model import N_INPUTS, N_STATES, plant_substeps
 
 _BYTES = 8   # float64
 
@@ -58,6 +66,36 @@ def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidan
                                            sc.follower_feedforward_tau), guidance)
 
 
+def _input_kinds(sc: FormationScenario) -> set:
+    """Fault kinds of the run's actuator (``'input'`` stage) faults: a leader failure (:mod:`.election`)."""
+    return {kind for f in sc.faults.faults if f.acts_on == "input" for kind in f.kinds}
+
+
+def _promote(sc: FormationScenario, agents: list, guidances: list, slots: FormationSlots, board, j: int,
+             t_e: float) -> None:
+    """Follower slot ``j`` becomes the leader at ``t_e`` [s]: it flies the mission reference translated by its
+    slot, the other followers re-form around it (:mod:`.election`)."""
+    new = agents[j + 1]
+    lead_ref = sc.reference.states(np.array([t_e]))[0]
+    offset, _ = slots.offsets(j, np.array([t_e]))
+    offset = np.atleast_2d(offset)[0]
+    shift = np.zeros(3)
+    here = desired_position(lead_ref, offset)
+    shift[:len(here)] = here - lead_ref[POSITION][:len(here)]
+    reference = ElectedReference(sc.reference, shift, board, j + 1)
+    if sc.followers[j].controller == "nmpc":
+        new.controller.reference = reference                      # keeps its NMPC, warm start and counters
+    else:
+        new.controller = CascadePD(sc.leader_gains, reference, sc.dt, sc.params, sc.limits)
+        new.controller.reset()
+    new.guidance = None
+    slots.anchor = j
+    has_plan = sc.followers[j].controller == "nmpc"
+    for g in guidances:
+        g.leader = new
+        g.use_prediction = g.use_prediction and has_plan
+
+
 def run_formation(scenario: FormationScenario, progress: bool = False) -> FormationResult:
     """Simulate ``scenario`` (see :mod:`quadlib.simulation.formation` for the per-step order) and return the result.
 
@@ -73,7 +111,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     check_memory(recorded_bytes(sc), f"the formation run of {n} agents with t_final={sc.t_final} s at dt={dt} s "
                                      f"({n_steps} control periods, record_horizons={sc.record_horizons})")
     geo = sc.geometry
-    offsets, yaw_offsets, K = geo.offsets_array, geo.yaw_offsets_array, geo.K_array
+    yaw_offsets, K, n_e = geo.yaw_offsets_array, geo.error_gains, geo.n_errors
+    slots = FormationSlots(geo)
     horizons = [_horizon(sc, i) for i in range(n)]
     record = sc.record_horizons and any(horizons)
 
@@ -81,8 +120,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     layout = Trace.layout(n_steps, (), sc.estimator, sc.noise is not None, sc.faults.has_actuator_faults)
     stacked = Trace.arrays(layout, n_agents=n)
     x_ref = np.empty((n_steps + 1, n, N_STATES))
-    v_ref = np.empty((n_steps + 1, n_f, 3))
-    e_est = np.empty((n_steps + 1, n_f, 3))
+    v_ref = np.empty((n_steps + 1, n_f, n_e))
+    e_est = np.empty((n_steps + 1, n_f, n_e))
     ref_h = np.full((n_steps, n, max(horizons) + 1, N_STATES), np.nan) if record else None
 
     streams = np.random.default_rng(sc.seed).spawn(n)              # one child stream per agent
@@ -104,27 +143,55 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     for j in range(n_f):
         i = j + 1
         nmpc_follower = horizons[i] > 0
-        guidance = FollowerGuidance(leader, offsets[j], K[j], yaw_offsets[j], dt,
+        guidance = FollowerGuidance(leader, slots, j, K[j], yaw_offsets[j], dt,
                                     rows=horizons[i] + 1 if nmpc_follower else 2,
                                     use_prediction=nmpc_follower and sc.follower_reference == "prediction",
                                     injector=injectors[i], x_ref=x_ref[:, i], v_ref=v_ref[:, j], errors=e_est[:, j],
                                     horizons=ref_h[:, i] if record and nmpc_follower else None)
         guidances.append(guidance)
         fleet_agents.append(make_agent(i, _follower_controller(sc, j, guidance), guidance))
+    avoid = sc.follower_nmpc.avoidance if n_f and horizons[1] else None
+    board = None
+    if avoid is not None:                          # neighbours' plans, one period old (NeighbourBoard)
+        board = NeighbourBoard(fleet_agents, horizons[1] + 1, avoid.neighbours)
+        for g in guidances:
+            g.neighbours = board
 
     t = dt * np.arange(n_steps + 1)
+    supervisor = None
+    if sc.election is not None:
+        flags = [inj.flags for inj in injectors]
+        inputs = [np.any([f[kd] for kd in f if kd in _input_kinds(sc)] or [np.zeros(n_steps + 1, bool)], axis=0)
+                  for f in flags]
+        anyf = [np.any(list(f.values()) or [np.zeros(n_steps + 1, bool)], axis=0) for f in flags]
+        supervisor = Supervisor(sc.election, dt, fleet_agents, guidances, inputs, anyf,
+                                lambda j, t_e: _promote(sc, fleet_agents, guidances, slots, board, j, t_e))
     wall0 = time.perf_counter()
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=n_steps, desc="formation run")
-    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt)).run(t, after_step=None if bar is None else
-                                                             lambda k: bar.update(1))
+
+    def after_step(k: int) -> None:
+        if board is not None:
+            board.record()
+        if supervisor is not None:
+            supervisor.after_period(k)
+        if bar is not None:
+            bar.update(1)
+
+    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt)).run(t, after_step=after_step)
     if bar is not None:
         bar.close()
     for g, a in zip(guidances, fleet_agents[1:]):
-        g.finish(n_steps, a.feedback)
+        if a.guidance is not None:
+            g.finish(n_steps, t[-1], a.feedback)
     x_ref[:, 0] = sc.reference.states(t)
+    leader_index = np.zeros(n_steps + 1, dtype=np.int64) if supervisor is None else supervisor.leader_index
+    for new in np.unique(leader_index[leader_index > 0]):           # an elected leader records its own reference
+        since = leader_index == new
+        x_ref[since, new] = fleet_agents[new].controller.reference.states(t[since])
+        v_ref[since, new - 1] = e_est[since, new - 1] = np.nan
 
     # NMPC statistics, plans and the leader's reference horizons R_X(k) (4.38)
     solve = {key: np.full((n_steps, n), np.nan) for key in ("solve_time", "iterations", "cost")}
@@ -145,13 +212,19 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     if record and horizons[0]:
         ref_h[:, 0, :horizons[0] + 1] = sc.reference.states(t[:-1, None] + sc.nmpc.dt * np.arange(horizons[0] + 1))
 
-    # true formation quantities
+    # true formation quantities, relative to the leader of each sample (after an election: the new one)
     xs = stacked["x"]
-    leader_true = xs[:, 0]
-    e_true = np.stack([formation_error(leader_true, xs[:, j + 1], offsets[j], yaw_offsets[j]) for j in range(n_f)],
+    leader_true = xs[np.arange(n_steps + 1), leader_index]
+    desired, _ = geo.desired_offsets(t)                                       # (K+1, n_f, d) from the original
+    anchor = np.where(leader_index > 0, leader_index - 1, 0)
+    desired = desired - np.where((leader_index > 0)[:, None, None], desired[np.arange(n_steps + 1), anchor][:, None],
+                                 0.0)
+    desired[leader_index > 0, anchor[leader_index > 0]] = np.nan              # the new leader has no slot
+    dim = desired.shape[-1]
+    e_true = np.stack([formation_error(leader_true, xs[:, j + 1], desired[:, j], yaw_offsets[j]) for j in range(n_f)],
                       axis=1)
-    lam = np.stack([relative_position(leader_true, xs[:, j + 1]) for j in range(n_f)], axis=1)
-    pos = xs[..., [State.X, State.Y, State.Z]]
+    lam = np.stack([relative_position(leader_true, xs[:, j + 1], dim) for j in range(n_f)], axis=1)
+    pos = xs[..., POSITION]
     distances = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
 
     kinds = sorted({kind for inj in injectors for kind in inj.flags})
@@ -162,6 +235,9 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         solve_cost=solve["cost"], solve_success=solve_ok, x_hat=stacked.get("x_hat"), P_diag=stacked.get("P_diag"),
         z=stacked.get("z"), formation_error_est=e_est if sc.estimator else None, predictions=preds,
         reference_horizons=ref_h, u_command=stacked.get("u_command"), counters=counters, meta=sc.describe(),
+        desired_offsets=desired if geo.schedule is not None or supervisor is not None else None,
+        leader_index=leader_index if supervisor is not None else None,
+        elections=[] if supervisor is None else supervisor.elections,
         fault_flags={kind: np.stack([inj.flags.get(kind, no_flags) for inj in injectors], axis=1) for kind in kinds})
     result.wall_time_s = time.perf_counter() - wall0
     return result

@@ -14,10 +14,99 @@ from __future__ import annotations
 import numpy as np
 
 from quadlib.formation.follower_pd import FollowerPD
+from quadlib.formation.geometry import FormationGeometry
 from quadlib.formation.references import ReferenceHorizon, follower_reference_horizon, naive_leader_prediction
 from quadlib.simulation.agent import Agent
 from quadlib.simulation.faults import FaultInjector
 from quadlib.vehicle.model import State
+
+
+POSITION = [State.X, State.Y, State.Z]
+
+
+class FormationSlots:
+    """The desired offsets lambda_j^d(t) every follower slot j flies, relative to the CURRENT leader.
+
+    Constant offsets or a :class:`quadlib.formation.schedule.ShapeSchedule` (:class:`FormationGeometry`), with
+    their rates (the feed-forward of (5.63)).  After a leader election (:mod:`.election`) the formation is
+    re-anchored on the new leader's slot a: follower j then flies lambda_j^d(t) - lambda_a^d(t) (and the rate
+    difference) from the new leader -- the same shape around a new origin, exact in the new leader's heading
+    frame when the heading offsets delta are zero.
+    """
+
+    def __init__(self, geometry: FormationGeometry) -> None:
+        self.geometry = geometry
+        self.anchor: int | None = None
+
+    def offsets(self, j: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(lambda_j^d, d lambda_j^d/dt) at ``times`` [s] (rows,): constant (2|3,) and ``None`` for a fixed
+        shape flown from the original leader (the thesis's path, unchanged), else (rows, 2|3) each."""
+        geo = self.geometry
+        if geo.schedule is None and self.anchor is None:
+            return geo.offsets_array[j], None
+        off, rate = geo.desired_offsets(times)
+        if self.anchor is None:
+            return off[:, j], rate[:, j]
+        return off[:, j] - off[:, self.anchor], rate[:, j] - rate[:, self.anchor]
+
+
+class NeighbourBoard:
+    """What the agents broadcast to each other for collision avoidance: every agent's predicted positions of the
+    PREVIOUS control period, shifted one period (as the leader's prediction, but one period old, so that every
+    follower sees the same information whatever its place in the per-step order).
+
+    An NMPC agent's broadcast is its plan P_X(k-1) (rows 1.., the last row repeated to fill the horizon); an
+    agent without a plan (PD, or before the first period) broadcasts its feedback position held constant (the
+    naive prediction).  Follower i's NMPC avoids the ``neighbours`` agents (leader included) nearest to it
+    now; with fewer agents the remaining rows are switched off.
+    """
+
+    def __init__(self, agents: list, rows: int, neighbours: int) -> None:
+        self.agents, self.rows, self.neighbours = agents, rows, neighbours
+        self.previous: list[np.ndarray | None] = [None] * len(agents)
+
+    def record(self) -> None:
+        """Keep every agent's plan of the period that just ended (called after each period)."""
+        for i, a in enumerate(self.agents):
+            pred = getattr(a.controller, "last_info", {}).get("prediction")
+            ok = pred is not None and np.all(np.isfinite(pred))
+            self.previous[i] = np.array(pred)[:, POSITION] if ok else None
+
+    def trajectory(self, i: int) -> np.ndarray:
+        """Agent ``i``'s broadcast predicted positions over this period's horizon, (rows, 3) [m]."""
+        prev = self.previous[i]
+        if prev is None:
+            return np.tile(self.agents[i].feedback[POSITION], (self.rows, 1))
+        shifted = prev[1:self.rows + 1]
+        return np.vstack([shifted, np.tile(shifted[-1], (self.rows - len(shifted), 1))])
+
+    def around(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (M, rows, 3), active (M,)) of the M = ``neighbours`` agents nearest to agent ``i``."""
+        others = [m for m in range(len(self.agents)) if m != i]
+        trajectories = np.array([self.trajectory(m) for m in others]).reshape(len(others), self.rows, 3)
+        here = self.agents[i].feedback[POSITION]
+        order = np.argsort(np.linalg.norm(trajectories[:, 0] - here, axis=-1), kind="stable")[:self.neighbours]
+        positions = np.zeros((self.neighbours, self.rows, 3))
+        positions[:len(order)] = trajectories[order]
+        return positions, np.arange(self.neighbours) < len(order)
+
+
+class ElectedReference:
+    """The reference of a follower elected leader: the mission reference translated by the constant earth-frame
+    vector ``shift`` [m] (its slot at the election instant), so that it takes over the mission without a jump;
+    with a :class:`NeighbourBoard` it keeps avoiding the others (``neighbour_positions``)."""
+
+    def __init__(self, reference, shift: np.ndarray, board: NeighbourBoard | None, index: int) -> None:
+        self.reference, self.shift, self.board, self.index = reference, np.asarray(shift, float), board, index
+
+    def states(self, t) -> np.ndarray:
+        x = np.array(self.reference.states(t), dtype=float)
+        x[..., POSITION] += self.shift
+        return x
+
+    @property
+    def neighbour_positions(self):
+        return None if self.board is None else self.board.around(self.index)
 
 
 class FollowerGuidance:
@@ -28,48 +117,65 @@ class FollowerGuidance:
     leader : the leader's :class:`~quadlib.simulation.agent.Agent` (it has acted when the follower senses):
         its ``feedback`` state, and in ``'prediction'`` mode its NMPCController's ``last_info['prediction']``
         P_{L,X}(k) (5.60)
-    offset, K, yaw_offset : the follower's slot lambda_i^d (2,) [m], diag(K_i) (3,) [1/s], delta_i [rad]
+    slots, j : the formation's :class:`FormationSlots` and this follower's slot j (its offsets lambda_j^d(t)
+        and rates, from a fixed shape or a schedule, relative to the current leader)
+    K, yaw_offset : diag(K_i) (3,) planar or (4,) 3D [1/s], delta_i [rad]
     dt : control period T [s];  rows : rows of the reference horizon (N+1 for an NMPC follower, 2 for PD)
     use_prediction : build the horizon from P_{L,X}(k) (row 0 := the leader's feedback state); else, or when
         the prediction is lost (``injector``, :class:`quadlib.simulation.faults.PredictionLoss`), from the
         leader's feedback state held constant (the naive scheme)
     injector : the follower's fault injector
-    x_ref, v_ref, errors : (K+1, 12), (K+1, 3), (K+1, 3) arrays receiving row 0 of every horizon (the
+    x_ref, v_ref, errors : (K+1, 12), (K+1, n_e), (K+1, n_e) arrays (n_e = 3 planar, 4 3D) receiving row 0 of every horizon (the
         follower's reference, its formation command v_i^ref (5.25) and its formation error from feedback)
     horizons : optional (K, rows', 12) array (rows' >= rows) receiving every full reference horizon
     """
 
-    def __init__(self, leader: Agent, offset, K, yaw_offset: float, dt: float, rows: int, use_prediction: bool,
-                 injector: FaultInjector, x_ref: np.ndarray, v_ref: np.ndarray, errors: np.ndarray,
-                 horizons: np.ndarray | None = None) -> None:
-        self.leader, self.offset, self.K, self.yaw_offset, self.dt = leader, offset, K, yaw_offset, dt
+    def __init__(self, leader: Agent, slots: FormationSlots, j: int, K, yaw_offset: float, dt: float, rows: int,
+                 use_prediction: bool, injector: FaultInjector, x_ref: np.ndarray, v_ref: np.ndarray,
+                 errors: np.ndarray, horizons: np.ndarray | None = None) -> None:
+        self.leader, self.slots, self.j, self.K, self.yaw_offset, self.dt = leader, slots, j, K, yaw_offset, dt
+        self.index = j + 1                       # this follower's place in the fleet (0 = the original leader)
         self.rows, self.use_prediction, self.injector = rows, use_prediction, injector
         self.x_ref, self.v_ref, self.errors, self.horizons = x_ref, v_ref, errors, horizons
+        self.neighbours: NeighbourBoard | None = None
         self.current: ReferenceHorizon | None = None
+        self.link_ok = True
 
     def update(self, k: int, t: float, x_feedback: np.ndarray) -> None:
-        """Build the reference horizon of control step ``k`` from the leader's broadcast and record it."""
+        """Build the reference horizon of control step ``k`` at time ``t`` [s] from the leader's broadcast, record
+        it, and hand the neighbours' shifted predictions to an avoiding NMPC (:class:`NeighbourBoard`)."""
         leader_prediction = None
+        self.link_ok = True
         if self.use_prediction:
-            leader_prediction = self.injector.receive(k, self.leader.controller.last_info["prediction"])
+            broadcast = self.leader.controller.last_info["prediction"]
+            # the fault schedule's link faults hit the ORIGINAL leader's links (before any election)
+            leader_prediction = broadcast if self.slots.anchor is not None else self.injector.receive(k, broadcast)
+            self.link_ok = leader_prediction is not None
         if leader_prediction is None:
             leader_prediction = naive_leader_prediction(self.leader.feedback, self.rows - 1)
         else:
             leader_prediction = np.array(leader_prediction[:self.rows], dtype=float)
             leader_prediction[0] = self.leader.feedback            # P_{L,X}(k) row 0 := the leader's state
-        self._set(k, leader_prediction, x_feedback)
+        self._set(k, t, leader_prediction, x_feedback)
         if self.horizons is not None:
             self.horizons[k, :self.rows] = self.current.states
 
-    def finish(self, k: int, x_feedback: np.ndarray) -> None:
+    def finish(self, k: int, t: float, x_feedback: np.ndarray) -> None:
         """Record the instantaneous reference at the last sample ``k`` (no control step: naive, one row)."""
-        self._set(k, naive_leader_prediction(self.leader.feedback, 1), x_feedback)
+        self._set(k, t, naive_leader_prediction(self.leader.feedback, 1), x_feedback)
 
-    def _set(self, k: int, leader_prediction: np.ndarray, x_feedback: np.ndarray) -> None:
-        h = follower_reference_horizon(leader_prediction, x_feedback, self.offset, self.dt, self.K,
-                                       self.yaw_offset)                                   # (5.61)-(5.64)
+    def _set(self, k: int, t: float, leader_prediction: np.ndarray, x_feedback: np.ndarray) -> None:
+        offset, rate = self.slots.offsets(self.j, t + self.dt * np.arange(len(leader_prediction)))
+        h = follower_reference_horizon(leader_prediction, x_feedback, offset, self.dt, self.K,
+                                       self.yaw_offset, rate)                             # (5.61)-(5.64)
         self.current = h
         self.x_ref[k], self.v_ref[k], self.errors[k] = h.states[0], h.v_body[0], h.errors[0]
+
+    @property
+    def neighbour_positions(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(positions (M, N+1, 3) [m], active (M,)) of the neighbours this follower's NMPC keeps away from, or
+        ``None`` when the run has no avoidance (see :class:`NeighbourBoard`)."""
+        return None if self.neighbours is None else self.neighbours.around(self.index)
 
     def states(self, t) -> np.ndarray:
         """The reference as a controller reads it: at the current step's horizon times ``t`` (rows,), the

@@ -26,10 +26,11 @@ class FormationResult(SavedArrays):
         they equal ``u``)
     x_ref : (K+1, n, 12) each agent's reference at t_k (leader: its trajectory; follower: row 0 of its
         reference horizon, positions (5.64), velocities (5.25)/(5.63))
-    v_ref : (K+1, n_f, 3) formation-controller output v_i^ref = [v_x, v_y (follower body frame), psi'] (5.25)
-    formation_error : (K+1, n_f, 3) e_i of (5.14)-(5.16) from the TRUE states [m, m, rad]
+    v_ref : (K+1, n_f, n_e) formation-controller output v_i^ref = [v_x, v_y (follower body frame), psi'(, v_z)] (5.25);
+        n_e = 3 for planar offsets, 4 with the vertical channel (3D offsets or a schedule)
+    formation_error : (K+1, n_f, n_e) e_i of (5.14)-(5.16) (+ e_iz) from the TRUE states [m, m, rad(, m)]
     formation_error_est : (K+1, n_f, 3) the same from the feedback (estimated) states, or ``None``
-    relative_position : (K+1, n_f, 2) true lambda_i of (5.6)-(5.7) [m]
+    relative_position : (K+1, n_f, 2|3) true lambda_i of (5.6)-(5.7) (+ z_i - z_L for 3D offsets) [m]
     distances : (K+1, n, n) true 3-D distances between agents [m]
     x_hat, P_diag : (K+1, n, 12) EKF estimates and variances, or ``None``
     z : (K+1, n, 6) measurements, or ``None`` (no noise model)
@@ -39,6 +40,12 @@ class FormationResult(SavedArrays):
     solve_time [s], solve_iterations, solve_cost : (K, n) NMPC statistics (NaN for PD agents)
     solve_success : (K, n) int8: 1 solved, 0 solver failure, -1 (``NOT_NMPC``) agent without NMPC
 
+    desired_offsets : (K+1, n_f, 2|3) lambda_j^d(t_k) [m] of each follower relative to the leader of that sample
+        (a schedule's time-varying offsets; after an election re-anchored on the new leader, whose own row is
+        NaN), or ``None`` for a fixed shape and a fixed leader (then ``meta['offsets']``)
+    leader_index : (K+1,) the agent leading at t_k (0 = the original leader), or ``None`` without elections
+    elections : one dict per leader election: ``t`` [s], ``lost``, ``elected`` (agent names), ``cause``
+
     fault_flags : per fault kind of the run's schedule, a boolean (K+1, n) array: that fault is active on
         agent i at t_k (:mod:`quadlib.simulation.faults`)
 
@@ -47,6 +54,7 @@ class FormationResult(SavedArrays):
     """
 
     ARRAY_DICTS = {"fault_flags": "fault__"}
+    JSON_FIELDS = ("counters", "meta", "elections")
 
     t: np.ndarray
     x: np.ndarray
@@ -70,6 +78,23 @@ class FormationResult(SavedArrays):
     counters: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
     fault_flags: dict = field(default_factory=dict)
+    desired_offsets: np.ndarray | None = None
+    leader_index: np.ndarray | None = None
+    elections: list = field(default_factory=list)
+
+    def min_distance(self) -> tuple[float, float, str, str]:
+        """The smallest true 3-D distance between two agents over the run: (distance [m], time [s], name, name)."""
+        d = np.array(self.distances, dtype=float)
+        d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
+        k, a, b = np.unravel_index(int(np.argmin(d)), d.shape)
+        names = self.agent_names
+        return float(d[k, a, b]), float(self.t[k]), names[min(a, b)], names[max(a, b)]
+
+    def min_distance_series(self) -> np.ndarray:
+        """(K+1,) smallest true distance between any two agents at each sample [m]."""
+        d = np.array(self.distances, dtype=float)
+        d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
+        return d.min(axis=(1, 2))
 
     @property
     def fault_active(self) -> np.ndarray:
@@ -129,6 +154,12 @@ class FormationResult(SavedArrays):
 
 
 def desired_positions(result: FormationResult) -> np.ndarray:
-    """(K+1, n_f, 2) desired follower positions (5.64) around the TRUE leader [m] (for plots of the 'V')."""
-    lam_d = np.asarray(result.meta["offsets"], float)
-    return np.stack([desired_position(result.x[:, 0], lam_d[j]) for j in range(lam_d.shape[0])], axis=1)
+    """(K+1, n_f, 2|3) desired follower positions (5.64) around the TRUE leader of each sample [m] (for plots
+    of the 'V'; 3 coordinates for 3D offsets or a schedule, NaN for an elected leader's own slot)."""
+    if result.desired_offsets is None:
+        lam_d = np.asarray(result.meta["offsets"], float)
+        return np.stack([desired_position(result.x[:, 0], lam_d[j]) for j in range(lam_d.shape[0])], axis=1)
+    lead = np.zeros(len(result.t), dtype=int) if result.leader_index is None else result.leader_index
+    x_leader = result.x[np.arange(len(result.t)), lead]
+    return np.stack([desired_position(x_leader, result.desired_offsets[:, j])
+                     for j in range(result.desired_offsets.shape[1])], axis=1)

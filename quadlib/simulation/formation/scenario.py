@@ -11,6 +11,8 @@ from quadlib.control.pd import PDGains
 from quadlib.core.validate import finite_array, non_negative, positive
 from quadlib.formation.follower_pd import FollowerPDGains
 from quadlib.formation.geometry import FormationGeometry
+from quadlib.formation.shapes import check_separation
+from quadlib.simulation.formation.election import LeaderElection
 from quadlib.simulation.disturbance import PlantMismatch, Wind
 from quadlib.simulation.faults import FaultSchedule
 from quadlib.vehicle.model import N_STATES, State, plant_substeps
@@ -96,6 +98,12 @@ class FormationScenario:
     wind : :class:`quadlib.simulation.disturbance.Wind` acting on every agent's plant (``None``: calm air)
     mismatch : :class:`quadlib.simulation.disturbance.PlantMismatch` of every agent's plant; the controllers and
         EKFs keep the nominal ``params`` (``None``: the plant is the nominal model)
+    election : :class:`quadlib.simulation.formation.election.LeaderElection`: detect a lost leader and elect a
+        follower in its place (``None``: the thesis's fixed leader)
+
+    Collision avoidance between agents is a setting of the followers' NMPC (``follower_nmpc.avoidance``,
+    :class:`quadlib.control.nmpc.NeighbourAvoidance`); the desired formation (every shape and every instant of a
+    schedule's transitions) must then keep its ``min_distance`` itself.
     """
 
     leader: AgentSpec
@@ -120,6 +128,7 @@ class FormationScenario:
     faults: Any = ()
     wind: Any = None
     mismatch: Any = None
+    election: Any = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.leader, AgentSpec):
@@ -216,9 +225,32 @@ class FormationScenario:
         if self.mismatch is not None and not isinstance(self.mismatch, PlantMismatch):
             raise ValueError(f"FormationScenario.mismatch must be None or a PlantMismatch, "
                              f"got {type(self.mismatch).__name__}")
+        if self.election is not None and not isinstance(self.election, LeaderElection):
+            raise ValueError(f"FormationScenario.election must be None or a LeaderElection, "
+                             f"got {type(self.election).__name__}")
+        self._check_avoidance(nmpc_followers)
         object.__setattr__(self, "faults", FaultSchedule.coerce(self.faults))
         self.faults.check(t_final, dt, agents=names, prediction_followers=self.prediction_followers,
                           followers=[a.name for a in followers], estimator=bool(self.estimator), limits=self.limits)
+
+    def _check_avoidance(self, nmpc_followers: list) -> None:
+        """Neighbour avoidance needs NMPC followers and a desired formation that keeps its minimum distance."""
+        avoid = None if self.follower_nmpc is None else self.follower_nmpc.avoidance
+        if avoid is None:
+            return
+        if len(nmpc_followers) != len(self.followers):
+            raise ValueError(f"FormationScenario.follower_nmpc.avoidance needs every follower on NMPC, but "
+                             f"{[a.name for a in self.followers if a.controller != 'nmpc']} are not")
+        geo, d_min = self.geometry, avoid.min_distance
+        field_ = f"FormationScenario.follower_nmpc.avoidance.min_distance = {d_min:g} m: the desired formation " \
+                 f"violates it itself -- "
+        try:
+            if geo.schedule is not None:
+                geo.schedule.check_separation(d_min)
+            else:
+                check_separation("offsets", geo.offsets_array, d_min, where="FormationGeometry.")
+        except ValueError as exc:
+            raise ValueError(field_ + str(exc)) from None
 
     @property
     def prediction_followers(self) -> tuple:
@@ -302,6 +334,11 @@ class FormationScenario:
             out["wind"] = settings(self.wind)
         if self.mismatch is not None:
             out["mismatch"] = settings(self.mismatch)
+        if self.geometry.schedule is not None:
+            out["schedule"] = [{"start": ph.start, "shape": ph.shape.name, "transition": ph.transition}
+                               for ph in self.geometry.schedule.phases]
+        if self.election is not None:
+            out["election"] = settings(self.election)
         return out
 
 
