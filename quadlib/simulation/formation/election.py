@@ -13,7 +13,8 @@ When is the leader lost?  At every control period k the supervisor (run by the e
 
 The leader is declared lost after ``timeout`` [s] of consecutive periods with a failure or a link down (a
 single lost broadcast is not a leader loss).  Then the rule of :class:`LeaderElection` elects a new leader among
-the followers that are healthy at t_k (no fault active on them):
+the followers that are healthy at t_k (no actuator or measurement fault active on them; a lost link to the
+leader does not count):
 
 * ``'lowest_index'`` -- the first of them in the scenario's order (a fixed succession, F1 before F2, ...);
 * ``'closest'`` -- the one closest to the lost leader's last position heard while it was healthy (ties: the
@@ -72,7 +73,8 @@ class Supervisor:
     settings : :class:`LeaderElection`;  dt : control period [s]
     agents : the fleet's agents (0 = the original leader);  guidances : the followers' guidances (slot order)
     input_faults : per agent, a boolean (K+1,) array: an actuator fault is active at t_k
-    any_fault : per agent, a boolean (K+1,) array: some fault is active at t_k
+    any_fault : per agent, a boolean (K+1,) array: an actuator or measurement fault is active at t_k (the
+        leader-link faults of the ``'prediction'`` stage do not make a follower unhealthy)
     promote : callback ``promote(j)`` that turns follower slot j into the leader (the engine's)
     """
 
@@ -82,6 +84,7 @@ class Supervisor:
         self.input_faults, self.any_fault, self.promote = input_faults, any_fault, promote
         self.leader = 0
         self.unhealthy_steps = 0
+        self.no_candidate = False
         self.last_heard = np.array(agents[0].feedback[:3], dtype=float)
         self.elections: list[dict] = []
         self.leader_index = np.zeros(len(input_faults[0]), dtype=np.int64)
@@ -103,7 +106,9 @@ class Supervisor:
             return
         healthy = [j for j in range(len(self.guidances)) if not self.any_fault[j + 1][k]]
         if not healthy:
-            log.warning("leader lost at t = %.3f s but no healthy follower to elect", (k + 1) * self.dt)
+            if not self.no_candidate:
+                log.warning("leader lost at t = %.3f s but no healthy follower to elect", (k + 1) * self.dt)
+            self.no_candidate = True
             return
         if self.settings.rule == "closest":
             dist = [np.linalg.norm(self.agents[j + 1].feedback[:3] - self.last_heard) for j in healthy]

@@ -66,9 +66,12 @@ def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidan
                                            sc.follower_feedforward_tau), guidance)
 
 
-def _input_kinds(sc: FormationScenario) -> set:
-    """Fault kinds of the run's actuator (``'input'`` stage) faults: a leader failure (:mod:`.election`)."""
-    return {kind for f in sc.faults.faults if f.acts_on == "input" for kind in f.kinds}
+def _active(injectors: list, sc: FormationScenario, stages: tuple) -> list[np.ndarray]:
+    """Per agent, a boolean (K+1,) array: a fault of one of ``stages`` is active at t_k (:mod:`.election`:
+    actuator faults are a failure of the agent; the leader-link faults of the ``'prediction'`` stage are not)."""
+    kinds = {kind for f in sc.faults.faults if f.acts_on in stages for kind in f.kinds}
+    return [np.any([flag for kind, flag in inj.flags.items() if kind in kinds]
+                   or [np.zeros(sc.n_steps + 1, dtype=bool)], axis=0) for inj in injectors]
 
 
 def _promote(sc: FormationScenario, agents: list, guidances: list, slots: FormationSlots, board, j: int,
@@ -160,11 +163,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     t = dt * np.arange(n_steps + 1)
     supervisor = None
     if sc.election is not None:
-        flags = [inj.flags for inj in injectors]
-        inputs = [np.any([f[kd] for kd in f if kd in _input_kinds(sc)] or [np.zeros(n_steps + 1, bool)], axis=0)
-                  for f in flags]
-        anyf = [np.any(list(f.values()) or [np.zeros(n_steps + 1, bool)], axis=0) for f in flags]
-        supervisor = Supervisor(sc.election, dt, fleet_agents, guidances, inputs, anyf,
+        supervisor = Supervisor(sc.election, dt, fleet_agents, guidances, _active(injectors, sc, ("input",)),
+                                _active(injectors, sc, ("input", "measurement")),
                                 lambda j, t_e: _promote(sc, fleet_agents, guidances, slots, board, j, t_e))
     wall0 = time.perf_counter()
     bar = None

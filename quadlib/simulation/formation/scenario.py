@@ -102,8 +102,9 @@ class FormationScenario:
         follower in its place (``None``: the thesis's fixed leader)
 
     Collision avoidance between agents is a setting of the followers' NMPC (``follower_nmpc.avoidance``,
-    :class:`quadlib.control.nmpc.NeighbourAvoidance`); the desired formation (every shape and every instant of a
-    schedule's transitions) must then keep its ``min_distance`` itself.
+    :class:`quadlib.control.nmpc.NeighbourAvoidance`); every desired shape (of a schedule: every phase's shape)
+    must then keep its ``min_distance`` itself.  A schedule's transitions may pass closer (down to the
+    schedule's own ``min_separation``): keeping the distance there is the avoidance's job.
     """
 
     leader: AgentSpec
@@ -242,15 +243,14 @@ class FormationScenario:
             raise ValueError(f"FormationScenario.follower_nmpc.avoidance needs every follower on NMPC, but "
                              f"{[a.name for a in self.followers if a.controller != 'nmpc']} are not")
         geo, d_min = self.geometry, avoid.min_distance
-        field_ = f"FormationScenario.follower_nmpc.avoidance.min_distance = {d_min:g} m: the desired formation " \
-                 f"violates it itself -- "
-        try:
-            if geo.schedule is not None:
-                geo.schedule.check_separation(d_min)
-            else:
-                check_separation("offsets", geo.offsets_array, d_min, where="FormationGeometry.")
-        except ValueError as exc:
-            raise ValueError(field_ + str(exc)) from None
+        where = f"FormationScenario.follower_nmpc.avoidance.min_distance = {d_min:g} m is violated by the desired " \
+                f"shape itself: "
+        if geo.schedule is None:
+            check_separation("offsets", geo.offsets_array, d_min, where=where + "FormationGeometry.")
+            return
+        for k, phase in enumerate(geo.schedule.phases):      # the shapes; transitions may pass closer (avoided)
+            check_separation("offsets", geo.schedule.phase_offsets[k], d_min,
+                             where=where + f"ShapeSchedule.phases[{k}] shape {phase.shape.name!r}: ")
 
     @property
     def prediction_followers(self) -> tuple:
