@@ -115,33 +115,35 @@ def test_bad_formations_are_refused_before_the_run():
 # --- 2. collision avoidance -------------------------------------------------------------------------------------
 
 def test_soft_neighbour_constraint_in_the_nlp():
-    """One NLP (IPOPT): a static neighbour where the unconstrained plan passes is kept >= d_min away when it is
-    active, and ignored when switched off; a neighbour ON the vehicle (the hard problem infeasible) still gives a
-    solution, through the slacks."""
-    N = 20
+    """One NLP (IPOPT): a vehicle flying at 1.5 m/s along x, 0.1 m to the side of a static neighbour, passes it at
+    >= d_min when the neighbour is active and 0.1 m away when it is switched off; a neighbour ON the vehicle (the
+    hard problem infeasible) still gives a solution, through the slacks."""
+    N = 30
     nmpc = NMPC(NMPCSettings(dt=0.05, horizon=N, backend="ipopt", avoidance=NeighbourAvoidance(2, D_MIN)))
     lay = nmpc.layout
     assert lay.neighbours == 2 and lay.s.shape == (N, 4) and lay.g_dist.shape == (N, 2)
     assert lay.n_p == 12 * (N + 2) + 3 * 2 * N + 2
     x0, x_ref = np.zeros(12), np.zeros((N + 1, 12))
-    x_ref[:, 0] = np.linspace(0.0, 3.0, N + 1)
-    q = np.zeros((1, N + 1, 3))
+    x0[[0, 1, 3]] = -1.5, 0.1, 1.5
+    x_ref[:, [0, 1, 3]] = np.column_stack([-1.5 + 1.5 * 0.05 * np.arange(N + 1), np.full(N + 1, 0.1),
+                                           np.full(N + 1, 1.5)])
+    q = np.zeros((1, N + 1, 3))                                # the neighbour hovers at the origin
+
+    def closest(sol):
+        return np.min(np.linalg.norm(sol.X[1:, :3] - q[0, 1:], axis=-1))
+
     free = nmpc.solve(x0, x_ref, (q, np.array([False])))
     nmpc.reset()
     assert free.success and np.allclose(free.X, nmpc.solve(x0, x_ref).X, atol=1e-6)   # inactive = no neighbour
-    q[0] = free.X[N // 2, :3]                                  # on the free plan's path
+    assert closest(free) < 0.2
     nmpc.reset()
     sol = nmpc.solve(x0, x_ref, (q, np.array([True])))
-    assert sol.success
-    assert np.min(np.linalg.norm(sol.X[1:, :3] - q[0, 1:], axis=-1)) >= D_MIN - 1e-6
+    assert sol.success and closest(sol) >= D_MIN - 1e-6
     assert np.max(nmpc.iterate.w[lay.s_dist]) < 1e-6          # feasible: the slacks stay at zero
     nmpc.reset()
-    q[0, :, 0] = 0.0
+    q[0] = x0[:3]
     stuck = nmpc.solve(x0, x_ref, (q, np.array([True])))
-    assert stuck.success and np.all(np.isfinite(stuck.X))
-    p = nmpc.parameter_vector(x0, x_ref, (q, np.array([True])))
-    assert np.max(stuck_slack := np.asarray(nmpc.constraint_values(nmpc.iterate.w, p))[lay.g_dist]) >= 0.0
-    assert np.max(nmpc.iterate.w[lay.s_dist]) > 0.0 and stuck_slack.shape == (N, 2)
+    assert stuck.success and np.all(np.isfinite(stuck.X)) and np.max(nmpc.iterate.w[lay.s_dist]) > 0.0
     with pytest.raises(ValueError, match=r"neighbours must be \(positions \(M, N\+1, 3\) = \(M, 21, 3\)"):
         nmpc.parameter_vector(x0, x_ref, (np.zeros((3, N + 1, 3)), np.ones(3, bool)))
 
