@@ -144,8 +144,8 @@ def test_soft_neighbour_constraint_in_the_nlp():
     q[0] = x0[:3]
     stuck = nmpc.solve(x0, x_ref, (q, np.array([True])))
     assert stuck.success and np.all(np.isfinite(stuck.X)) and np.max(nmpc.iterate.w[lay.s_dist]) > 0.0
-    with pytest.raises(ValueError, match=r"neighbours must be \(positions \(M, N\+1, 3\) = \(M, 21, 3\)"):
-        nmpc.parameter_vector(x0, x_ref, (np.zeros((3, N + 1, 3)), np.ones(3, bool)))
+    with pytest.raises(ValueError, match=r"neighbours must be \(positions \(M, N\+1, 3\) = \(M, 31, 3\)"):
+        nmpc.ocp.parameter_vector(x0, x_ref, (np.zeros((3, N + 1, 3)), np.ones(3, bool)))
 
 
 def test_the_swap_collides_without_avoidance_and_keeps_d_min_with_it():
