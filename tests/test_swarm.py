@@ -9,20 +9,23 @@ from quadlib.control.nmpc import NMPC, NMPCSettings, NeighbourAvoidance
 from quadlib.formation.geometry import FormationGeometry, desired_position
 from quadlib.formation.schedule import ShapeSchedule
 from quadlib.formation.shapes import FormationShape, diamond, line_abreast, v_shape
-from quadlib.simulation.faults import LinkLoss, ThrustLoss
+from quadlib.simulation.faults import LinkLoss
 from quadlib.simulation.formation import AgentSpec, FormationResult, FormationScenario, run_formation
 from quadlib.simulation.formation.election import LeaderElection
-from quadlib.vehicle.reference import ConstantYaw, Helix
+from quadlib.simulation.formation.swarm import (
+    D_MIN,
+    LOSS_OFFSETS,
+    SWAP_FROM as SIDES,
+    SWAP_TO as SWAPPED,
+    leader_loss_scenario,
+    summary,
+    swap_scenario,
+    tour_scenario,
+)
 
-HOVER = Helix(radius=0.0, omega=0.0, climb_rate=0.0, yaw=ConstantYaw(0.0))
-#: The swap: F1 and F2 exchange sides behind a hovering leader, their desired paths 0.3 m apart at mid-swap.
-SIDES = FormationShape("sides", ((-2.0, -2.0, 0.15), (-2.0, 2.0, -0.15)))
-SWAPPED = FormationShape("swapped", ((-2.0, 2.0, 0.15), (-2.0, -2.0, -0.15)))
-D_MIN = 1.0
 #: Tolerance [m] below D_MIN allowed in the closed loop (the constraint binds on the one-period-old plans of the
 #: neighbours, and the plant's RK4 differs from the NMPC's Euler prediction).
 D_MIN_TOLERANCE = 0.02
-
 
 def _x0(position) -> tuple:
     x = np.zeros(12)
@@ -32,19 +35,9 @@ def _x0(position) -> tuple:
 
 def _scenario(offsets0, controller="pd", t_final=8.0, dt=None, **kw) -> FormationScenario:
     dt = dt or (0.05 if controller == "nmpc" else 0.01)
-    leader = kw.pop("leader_controller", "pd" if controller == "pd" else "nmpc")
     followers = tuple(AgentSpec(f"F{j + 1}", _x0(o), controller) for j, o in enumerate(offsets0))
-    return FormationScenario(leader=AgentSpec("L", _x0((0.0, 0.0, 0.0)), leader), followers=followers,
+    return FormationScenario(leader=AgentSpec("L", _x0((0.0, 0.0, 0.0)), controller), followers=followers,
                              t_final=t_final, dt=dt, **kw)
-
-
-def _swap(avoid: bool) -> FormationResult:
-    schedule = ShapeSchedule(((0.0, SIDES), (1.0, SWAPPED, 3.0)), min_separation=0.2, assignment="index")
-    nmpc = NMPCSettings(dt=0.05, horizon=20, Q=(1.0,) * 12, rti_qp_solver="piqp",
-                        avoidance=NeighbourAvoidance(2, D_MIN) if avoid else None)
-    return run_formation(_scenario(SIDES.offsets, "nmpc", t_final=7.0, leader_controller="pd",
-                                   geometry=FormationGeometry(schedule=schedule), follower_reference="naive",
-                                   follower_nmpc=nmpc, reference=HOVER, record_horizons=False))
 
 
 # --- 1. the engine flies a schedule -----------------------------------------------------------------------------
@@ -149,7 +142,7 @@ def test_soft_neighbour_constraint_in_the_nlp():
 
 
 def test_the_swap_collides_without_avoidance_and_keeps_d_min_with_it():
-    plain, avoiding = _swap(False), _swap(True)
+    plain, avoiding = run_formation(swap_scenario(False)), run_formation(swap_scenario(True))
     d_plain, d_avoid = plain.distances[:, 1, 2], avoiding.distances[:, 1, 2]
     assert d_plain.min() < 0.5 * D_MIN                       # the desired paths pass 0.3 m apart
     assert avoiding.min_distance()[0] >= D_MIN - D_MIN_TOLERANCE
@@ -157,17 +150,18 @@ def test_the_swap_collides_without_avoidance_and_keeps_d_min_with_it():
     for r in (plain, avoiding):                              # both complete the swap
         np.testing.assert_allclose(r.x[-1, 1:, :3], np.array(SWAPPED.offsets), atol=0.1)
         assert r.counters["F1"]["nmpc_failures"] == r.counters["F2"]["nmpc_failures"] == 0
+    row = summary("swap", avoiding, D_MIN)
+    assert row["min_distance_m"] == avoiding.min_distance()[0] and row["min_distance_pair"] == ["F1", "F2"]
 
 
 # --- 3. leader loss ----------------------------------------------------------------------------------------------
 
-OFFSETS_3 = ((-3.0, -3.0, 0.0), (-1.5, 1.5, 0.0), (-4.0, 0.0, 0.0))
+OFFSETS_3 = LOSS_OFFSETS
 
 
 @pytest.mark.parametrize("rule, elected", [("lowest_index", "F1"), ("closest", "F2")])
 def test_a_failed_leader_is_replaced_and_the_formation_reforms(rule, elected, tmp_path):
-    sc = _scenario(OFFSETS_3, geometry=FormationGeometry(offsets=OFFSETS_3), t_final=10.0,
-                   faults=(ThrustLoss(start=3.0, fraction=1.0, agent="L"),), election=LeaderElection(rule, 0.25))
+    sc = leader_loss_scenario("failure", rule)
     r = run_formation(sc)
     assert r.elections == [{"t": pytest.approx(3.25), "lost": "L", "elected": elected, "cause": "leader failure"}]
     a = r.index(elected)
@@ -186,9 +180,7 @@ def test_a_failed_leader_is_replaced_and_the_formation_reforms(rule, elected, tm
 
 def test_a_lost_leader_link_elects_a_new_leader_for_the_nmpc_formation():
     nmpc = NMPCSettings(dt=0.05, horizon=20)
-    sc = _scenario(OFFSETS_3, "nmpc", geometry=FormationGeometry(offsets=OFFSETS_3), t_final=10.0, nmpc=nmpc,
-                   faults=(LinkLoss(1.0, start=3.0),), election=LeaderElection(), record_horizons=False)
-    r = run_formation(sc)
+    r = run_formation(leader_loss_scenario("link"))
     assert [(e["elected"], e["cause"]) for e in r.elections] == [("F1", "link loss")]
     assert r.elections[0]["t"] == pytest.approx(3.25)
     lam = np.asarray(OFFSETS_3)

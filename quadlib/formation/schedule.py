@@ -42,7 +42,15 @@ import numpy as np
 from scipy.optimize import brentq, linear_sum_assignment
 
 from quadlib.core.validate import finite_array, finite_scalar, positive
-from quadlib.formation.shapes import RELATIVE_TOLERANCE, FormationShape, check_separation
+from quadlib.formation.shapes import (
+    RELATIVE_TOLERANCE,
+    FormationShape,
+    check_separation,
+    diamond,
+    line_abreast,
+    ring,
+    v_shape,
+)
 
 #: How followers are assigned to the slots of a new shape (see the module docstring).
 ASSIGNMENTS = ("min_distance", "index")
@@ -247,3 +255,19 @@ class ShapeSchedule:
                                  f"to phases[{k}] {p.shape.name!r} (t = {p.start:g}..{p.start + p.transition:g} s) "
                                  f"{who} come {dist:.3g} m apart at t = {t:.4g} s, closer than "
                                  f"min_separation = {min_sep:g} m")
+
+
+def shape_tour(n_followers: int, spacing: float = 2.0, first_change: float = 4.0, hold: float = 5.0,
+               transition: float = 3.0, diamond_lift: float = 1.5, min_separation: float = 1.0) -> ShapeSchedule:
+    """The tour of shapes of notebook 08: V -> line abreast -> diamond -> circle, each at ``spacing`` [m].
+
+    The first change starts at ``first_change`` [s], the next ones every ``hold`` [s] (> ``transition``, the blend
+    duration [s]).  The diamond flies ``diamond_lift`` [m] above the leader (3D): flat, the diamond -> circle
+    transition of 10 or more followers would pass through the leader's spot, and lifted the checks below pass for
+    up to 8 and from 16 to at least 20 followers.  Raises ``ValueError`` (the schedule's exact separation check)
+    when a transition brings two agents closer than ``min_separation`` [m].
+    """
+    lifted = FormationShape("diamond", diamond(n_followers, spacing).offsets_array + [0.0, 0.0, diamond_lift])
+    shapes = (v_shape(n_followers, spacing), line_abreast(n_followers, spacing), lifted, ring(n_followers, spacing))
+    return ShapeSchedule(tuple((0.0, s) if k == 0 else (first_change + (k - 1) * hold, s, transition)
+                               for k, s in enumerate(shapes)), min_separation=min_separation)
