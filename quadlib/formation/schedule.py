@@ -257,17 +257,31 @@ class ShapeSchedule:
                                  f"min_separation = {min_sep:g} m")
 
 
-def shape_tour(n_followers: int, spacing: float = 2.0, first_change: float = 4.0, hold: float = 5.0,
-               transition: float = 3.0, diamond_lift: float = 1.5, min_separation: float = 1.0) -> ShapeSchedule:
+def shape_tour(n_followers: int, spacing: float = 2.0, first_change: float = 4.0, hold: float = 2.0,
+               transition: float = 3.0, max_speed: float | None = 2.0, diamond_lift: float = 1.5,
+               min_separation: float = 1.0) -> ShapeSchedule:
     """The tour of shapes of notebook 08: V -> line abreast -> diamond -> circle, each at ``spacing`` [m].
 
-    The first change starts at ``first_change`` [s], the next ones every ``hold`` [s] (> ``transition``, the blend
-    duration [s]).  The diamond flies ``diamond_lift`` [m] above the leader (3D): flat, the diamond -> circle
-    transition of 10 or more followers would pass through the leader's spot, and lifted the checks below pass for
-    up to 8 and from 16 to at least 20 followers.  Raises ``ValueError`` (the schedule's exact separation check)
-    when a transition brings two agents closer than ``min_separation`` [m].
+    The first change starts at ``first_change`` [s]; each shape then holds ``hold`` [s] after its transition
+    ends.  A transition lasts ``transition`` [s], or longer so that no slot moves faster than ``max_speed``
+    [m/s] relative to the leader (the blend's peak rate is 15/8 of the mean: D >= 1.875 max_i |dlambda_i| /
+    max_speed; ``None``: always ``transition``) -- wide formations need it (measured: 20 followers with 3 s
+    transitions lag their slots by up to 3.3 m and sink up to 6 m).  The diamond flies ``diamond_lift`` [m]
+    above the leader (3D): flat, the diamond -> circle transition of 10 or more followers passes through the
+    leader's spot; lifted, the exact separation check passes for up to 8 and from 16 to at least 20 followers.
+    Raises ``ValueError`` when a transition brings two agents closer than ``min_separation`` [m].
     """
     lifted = FormationShape("diamond", diamond(n_followers, spacing).offsets_array + [0.0, 0.0, diamond_lift])
     shapes = (v_shape(n_followers, spacing), line_abreast(n_followers, spacing), lifted, ring(n_followers, spacing))
-    return ShapeSchedule(tuple((0.0, s) if k == 0 else (first_change + (k - 1) * hold, s, transition)
-                               for k, s in enumerate(shapes)), min_separation=min_separation)
+    durations = [positive("shape_tour: transition", transition)] * (len(shapes) - 1)
+    if max_speed is not None:                    # the assignment does not depend on the timing: take it first
+        positive("shape_tour: max_speed", max_speed)
+        slots = ShapeSchedule(tuple((float(k), s_, 0.5) if k else (0.0, s_) for k, s_ in enumerate(shapes)),
+                              min_separation=min_separation).phase_offsets
+        moves = np.linalg.norm(np.diff(slots, axis=0), axis=-1).max(axis=-1)
+        durations = [max(d, 1.875 * float(m) / max_speed) for d, m in zip(durations, moves)]
+    phases, start = [(0.0, shapes[0])], first_change
+    for shape, d in zip(shapes[1:], durations):
+        phases.append((start, shape, d))
+        start += d + hold
+    return ShapeSchedule(tuple(phases), min_separation=min_separation)

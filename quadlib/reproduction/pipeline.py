@@ -68,6 +68,11 @@ NOTEBOOKS = (
     NotebookSpec("07_robustness", "Monte Carlo robustness study on Dask: wind, plant mismatch, sensor quality, "
                                   "link loss; where PD and NMPC break; the thesis's claims under disturbance.",
                  _figs("nb07_success_rate", "nb07_formation_error"), ("robustness.json", "robustness.md")),
+    NotebookSpec("08_swarm", "Beyond the thesis: shape schedules in 3D, collision avoidance between followers, "
+                             "leader loss and election, a 20-follower formation, an animation.",
+                 _figs("nb08_shapes", "nb08_shapes_3d", "nb08_swap_distance", "nb08_swap_paths", "nb08_leader_failure",
+                       "nb08_leader_link_loss", "nb08_swarm_shapes", "nb08_swarm", "nb08_swarm_distance"),
+                 ("swarm.json", "swarm.md")),
     NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, both profiles, with "
                                            "PASS/FAIL.",
                  (), ("reproduction.md", "reproduction.json", "figures_index.json", "profiles.md")),
