@@ -32,6 +32,8 @@ class SavedArrays:
     ARRAY_DICTS: ClassVar[dict[str, str]] = {}
     #: fields stored as JSON
     JSON_FIELDS: ClassVar[tuple[str, ...]] = ("counters", "meta")
+    #: JSON fields a file may lack (added later: older files load with the field's default)
+    OPTIONAL_JSON_FIELDS: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def _array_fields(cls) -> list:
@@ -59,7 +61,7 @@ class SavedArrays:
             if JSON_KEY not in names:
                 raise ValueError(f"{path} is not a saved {cls.__name__} (no {JSON_KEY!r} entry)")
             kw = json.loads(str(data[JSON_KEY]))
-            missing = [k for k in cls.JSON_FIELDS if k not in kw]
+            missing = [k for k in cls.JSON_FIELDS if k not in kw and k not in cls.OPTIONAL_JSON_FIELDS]
             for f in cls._array_fields():
                 if f.name in names:
                     kw[f.name] = data[f.name]

@@ -23,21 +23,32 @@ beyond the bound, e.g. theta = 1.5 rad, makes |theta_1| > tilt_ref_max whatever 
 feasible and its solution brings the tilt back within the bound as fast as the inputs allow.  The
 violation of a plan is reported (``NMPCSolution.tilt_violation``) and counted.
 
+Neighbour avoidance (beyond the thesis, ``NMPCSettings.avoidance``, issue 15): the plan keeps a minimum distance
+d_min to M neighbours' predicted positions q_{m,j+1}, given as parameters, with the same soft form,
+
+                a_m (||r(X_{j+1}) - q_{m,j+1}||^2 - d_min^2) + D_{j,m} / rho_d >= 0,   D_j >= 0,   j = 0..N-1
+
+(r the position of the state, a_m in {0, 1} switches row m off, rho_d = ``NeighbourAvoidance.penalty`` [1/m^2],
+the slacks D in the cost like S).  In squared metres, so the rows are smooth everywhere (also where r = q).
+Without avoidance (M = 0) the layout, the NLP and every index below are the thesis's plus the tilt slacks.
+
 Layout (built once, as CasADi SX, and checked against its own index maps, :class:`NLPLayout`):
 
 * decision vector ``w = [X_0, U_0, S_0, X_1, U_1, S_1, ..., X_{N-1}, U_{N-1}, S_{N-1}, X_N]``
-  (stage-wise; S_j = (S_phi, S_theta) softens the tilt of X_{j+1}).  Without the slacks this is a
+  (stage-wise; S_j = (S_phi, S_theta) softens the tilt of X_{j+1}, followed by the M distance slacks D_j).  Without the slacks this is a
   permutation of the W of (4.44)/(4.56) (which lists all U first, then all X); the stage-wise order is
   the one FATROP and HPIPM need to see the optimal-control structure.  ``dim W = 4N + 12(N+1)`` as in
   4.3.4, plus 2N slacks.
-* constraints ``g = [gap_0, init, tilt_0, gap_1, tilt_1, ..., gap_{N-1}, tilt_{N-1}]`` with
+* constraints ``g = [gap_0, init, tilt_0, gap_1, tilt_1, ..., gap_{N-1}, tilt_{N-1}]`` (each tilt_j followed
+  by the M distance rows dist_j) with
   ``gap_j = X_{j+1} - f(X_j, U_j)``, ``init = X_0 - X(k)`` (the rows of G_2 in (4.49)/(4.60)) and
   ``tilt_j = [phi, theta] -+ S_j / rho`` of f(X_j, U_j) (= X_{j+1}),
   so that each stage reads "dynamics to the next stage, then this stage's path constraints", functions of
   the stage's own variables only (the block form FATROP/HPIPM accept).  The sign convention
   ``x_{k+1} - f(x_k, u_k)`` is the one FATROP requires (+I on X_{j+1}).
-* parameter ``p = [X(k) (12), Xref_0 (12), ..., Xref_N (12)]``: the measured/estimated state and the
-  reference matrix R_X(k) of (4.38), one vector so that every solver is built once.
+* parameter ``p = [X(k) (12), Xref_0 (12), ..., Xref_N (12)(, q (N, M, 3), a (M))]``: the measured/estimated
+  state, the reference matrix R_X(k) of (4.38) and the neighbours' predicted positions and flags, one vector
+  so that every solver is built once.
 
 Choices where the thesis is silent or inconsistent:
 

@@ -177,10 +177,6 @@ class NMPCSettings:
             if not isinstance(self.avoidance, NeighbourAvoidance):
                 raise ValueError(f"NMPCSettings.avoidance must be a NeighbourAvoidance or None, "
                                  f"got {type(self.avoidance).__name__}")
-            if self.backend in ("rti", "sqp") and self.rti_qp_solver == "riccati":
-                raise ValueError("NMPCSettings.avoidance needs a QP solver that handles path constraints: with "
-                                 f"backend={self.backend!r}, rti_qp_solver must be one of {list(CONIC_QP_SOLVERS)}, "
-                                 "got 'riccati' (the Riccati kernel keeps input bounds only)")
         registry.backend_class(self.backend).check_settings(self)
 
     @property

@@ -21,7 +21,7 @@ from quadlib.control.nmpc.codegen import check_size
 from quadlib.control.nmpc.linesearch import LS_FULL_STEP, MeritFunction, backtrack, penalty_parameter
 from quadlib.control.nmpc.ocp import AS_TOL, OCP
 from quadlib.control.nmpc.riccati import RiccatiKernel
-from quadlib.control.nmpc.settings import NMPCSettings, available_rti_qp_solvers
+from quadlib.control.nmpc.settings import CONIC_QP_SOLVERS, NMPCSettings, available_rti_qp_solvers
 from quadlib.vehicle.model import N_INPUTS
 
 #: Largest number of active-set changes (Riccati solves) per QP before the general QP solver is used.
@@ -310,6 +310,10 @@ class SQPBackend(Backend):
 
     @classmethod
     def check_settings(cls, settings: NMPCSettings) -> None:
+        if settings.avoidance is not None and settings.rti_qp_solver == "riccati":
+            raise ValueError("NMPCSettings.avoidance needs a QP solver that handles path constraints: with "
+                             f"backend={settings.backend!r}, rti_qp_solver must be one of "
+                             f"{list(CONIC_QP_SOLVERS)}, got 'riccati' (the Riccati kernel keeps input bounds only)")
         for name in ("rti_qp_solver", "fallback_qp_solver"):
             q = getattr(settings, name)
             if q != "riccati" and not ca.has_conic(q):

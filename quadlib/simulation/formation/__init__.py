@@ -31,6 +31,13 @@ faults on z before the EKF update (step 1), a :class:`quadlib.simulation.faults.
 P_{L,X}(k) by the naive prediction for the NMPC followers it hits (step 2), actuator faults sit between each
 agent's command and its plant (step 3; the EKFs predict with the commands).  They draw no random numbers.
 
+Beyond the thesis (issue 15): the offsets may follow a shape schedule (every follower's reference uses
+lambda^d(t) and its rate, :class:`~quadlib.simulation.formation.followers.FormationSlots`); NMPC followers with
+``follower_nmpc.avoidance`` keep a minimum distance to the other agents' plans of the previous period
+(:class:`~quadlib.simulation.formation.followers.NeighbourBoard`, refreshed after every period); with
+``election`` a lost leader is replaced by a follower (:mod:`.election`, judged after every period).  The
+runs of notebook 08 are built by :mod:`.swarm`.
+
 Choices (documented here, surfaced in the report): all agents share one control period ``dt`` (NMPC and EKF
 settings must use the same ``dt``); every EKF starts at its agent's true initial state (the thesis's
 P_0 = 0.001 I says the initial state is known); in ``'prediction'`` mode the first row of P_{L,X}(k) is
@@ -38,9 +45,10 @@ replaced by the leader's feedback state (it equals it up to the NLP's constraint
 follower reference ``x_ref`` is row 0 of its reference horizon (for PD followers: the instantaneous
 formation reference, positions by (5.64) and velocities by (5.25)).
 """
+from quadlib.simulation.formation.election import ELECTION_RULES, LeaderElection
 from quadlib.simulation.formation.engine import recorded_bytes, run_formation
 from quadlib.simulation.formation.result import NOT_NMPC, FormationResult, desired_positions
 from quadlib.simulation.formation.scenario import CONTROLLERS, REFERENCE_MODES, AgentSpec, FormationScenario
 
-__all__ = ["AgentSpec", "CONTROLLERS", "FormationResult", "FormationScenario", "NOT_NMPC", "REFERENCE_MODES",
+__all__ = ["AgentSpec", "CONTROLLERS", "ELECTION_RULES", "LeaderElection", "FormationResult", "FormationScenario", "NOT_NMPC", "REFERENCE_MODES",
            "desired_positions", "recorded_bytes", "run_formation"]

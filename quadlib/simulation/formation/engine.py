@@ -20,6 +20,7 @@ from quadlib.simulation.formation.followers import (
     FormationSlots,
     NeighbourBoard,
     PDFollowerController,
+    relative_offsets,
 )
 from quadlib.simulation.formation.result import NOT_NMPC, FormationResult
 from quadlib.simulation.formation.scenario import FormationScenario
@@ -41,7 +42,9 @@ def recorded_bytes(sc: FormationScenario) -> int:
     n, n_f, K = len(sc.agents), len(sc.followers), sc.n_steps
     per_agent = Trace.nbytes(Trace.layout(K, (), sc.estimator, sc.noise is not None, sc.faults.has_actuator_faults))
     horizons = [_horizon(sc, i) for i in range(n)]
-    samples = (K + 1) * (N_STATES * n + 3 * 3 * n_f + 2 * n_f + n * n)     # x_ref, v_ref/e/e_est, lambda, distances
+    n_e = sc.geometry.n_errors
+    # x_ref; v_ref, e, e_est; lambda and the desired offsets; distances
+    samples = (K + 1) * (N_STATES * n + 3 * n_e * n_f + 2 * 3 * n_f + n * n)
     samples += K * 4 * n                                                     # solve statistics
     plans = sum(K * ((N + 1) * N_STATES + N * N_INPUTS) for N in horizons if N)   # NMPCController.solutions
     if sc.record_horizons and any(horizons):
@@ -215,11 +218,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     # true formation quantities, relative to the leader of each sample (after an election: the new one)
     xs = stacked["x"]
     leader_true = xs[np.arange(n_steps + 1), leader_index]
-    desired, _ = geo.desired_offsets(t)                                       # (K+1, n_f, d) from the original
-    anchor = np.where(leader_index > 0, leader_index - 1, 0)
-    desired = desired - np.where((leader_index > 0)[:, None, None], desired[np.arange(n_steps + 1), anchor][:, None],
-                                 0.0)
-    desired[leader_index > 0, anchor[leader_index > 0]] = np.nan              # the new leader has no slot
+    desired = relative_offsets(geo.desired_offsets(t)[0], leader_index - 1)  # (K+1, n_f, d); NaN: the leader
     dim = desired.shape[-1]
     e_true = np.stack([formation_error(leader_true, xs[:, j + 1], desired[:, j], yaw_offsets[j]) for j in range(n_f)],
                       axis=1)

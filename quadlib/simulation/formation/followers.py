@@ -24,6 +24,22 @@ from quadlib.vehicle.model import State
 POSITION = [State.X, State.Y, State.Z]
 
 
+def relative_offsets(offsets: np.ndarray, anchor) -> np.ndarray:
+    """Offsets (or rates) (..., n_f, d) of the original formation re-expressed from the slot ``anchor`` (...,)
+    of an elected leader: lambda_j - lambda_anchor, the anchor's own row NaN; where ``anchor`` < 0 (the
+    original leader leads) unchanged."""
+    off = np.array(offsets, dtype=float)
+    anchor = np.broadcast_to(np.asarray(anchor), off.shape[:-2])
+    elected = anchor >= 0
+    if not np.any(elected):
+        return off
+    a = np.where(elected, anchor, 0)
+    base = np.take_along_axis(off, a[..., None, None], axis=-2)             # (..., 1, d)
+    out = np.where(elected[..., None, None], off - base, off)
+    out[(np.arange(off.shape[-2]) == a[..., None]) & elected[..., None]] = np.nan
+    return out
+
+
 class FormationSlots:
     """The desired offsets lambda_j^d(t) every follower slot j flies, relative to the CURRENT leader.
 
@@ -45,9 +61,8 @@ class FormationSlots:
         if geo.schedule is None and self.anchor is None:
             return geo.offsets_array[j], None
         off, rate = geo.desired_offsets(times)
-        if self.anchor is None:
-            return off[:, j], rate[:, j]
-        return off[:, j] - off[:, self.anchor], rate[:, j] - rate[:, self.anchor]
+        anchor = -1 if self.anchor is None else self.anchor
+        return relative_offsets(off, anchor)[:, j], relative_offsets(rate, anchor)[:, j]
 
 
 class NeighbourBoard:

@@ -55,6 +55,7 @@ class FormationResult(SavedArrays):
 
     ARRAY_DICTS = {"fault_flags": "fault__"}
     JSON_FIELDS = ("counters", "meta", "elections")
+    OPTIONAL_JSON_FIELDS = ("elections",)
 
     t: np.ndarray
     x: np.ndarray
