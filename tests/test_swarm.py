@@ -60,7 +60,8 @@ def test_followers_fly_the_shape_schedule_in_3d(controller):
     final = desired_position(r.x[-1, 0], schedule.phase_offsets[-1])
     np.testing.assert_allclose(r.x[-1, 1:, :3], final, atol=0.15)
     # during the shape changes the formation error stays small (the offsets' rates are fed forward)
-    assert np.max(np.abs(r.formation_error[r.t > 1.0][..., [0, 1, 3]])) < 0.5
+    # (measured: 0.12 m PD, 0.13 m NMPC; without the feed-forward 1.25 m and 0.61 m)
+    assert np.max(np.abs(r.formation_error[r.t > 1.0][..., [0, 1, 3]])) < 0.3
     assert r.min_distance()[0] > 0.9 * schedule.min_separation
 
 

@@ -14,9 +14,8 @@ import numpy as np
 
 from quadlib.reproduction.plotting import LINK_STYLE, TIME_LABEL, figure_legend, state_label
 from quadlib.simulation.formation import desired_positions
+from quadlib.simulation.formation.followers import POSITION
 from quadlib.vehicle.model import State
-
-POSITION = [State.X, State.Y, State.Z]
 
 
 def _leaders(fr) -> np.ndarray:

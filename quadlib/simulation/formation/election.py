@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadlib.core.validate import positive
+from quadlib.simulation.formation.followers import POSITION
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +86,7 @@ class Supervisor:
         self.leader = 0
         self.unhealthy_steps = 0
         self.no_candidate = False
-        self.last_heard = np.array(agents[0].feedback[:3], dtype=float)
+        self.last_heard = np.array(agents[0].feedback[POSITION], dtype=float)
         self.elections: list[dict] = []
         self.leader_index = np.zeros(len(input_faults[0]), dtype=np.int64)
 
@@ -99,7 +100,7 @@ class Supervisor:
         link_down = bool(receivers) and not any(g.link_ok for g in receivers)
         if not (failed or link_down):
             self.unhealthy_steps = 0
-            self.last_heard = np.array(self.agents[0].feedback[:3], dtype=float)
+            self.last_heard = np.array(self.agents[0].feedback[POSITION], dtype=float)
             return
         self.unhealthy_steps += 1
         if self.unhealthy_steps * self.dt < self.settings.timeout - 1e-9:
@@ -111,7 +112,7 @@ class Supervisor:
             self.no_candidate = True
             return
         if self.settings.rule == "closest":
-            dist = [np.linalg.norm(self.agents[j + 1].feedback[:3] - self.last_heard) for j in healthy]
+            dist = [np.linalg.norm(self.agents[j + 1].feedback[POSITION] - self.last_heard) for j in healthy]
             new = healthy[int(np.argmin(dist))]
         else:
             new = healthy[0]
