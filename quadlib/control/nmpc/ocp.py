@@ -35,9 +35,9 @@ Without avoidance (M = 0) the layout, the NLP and every index below are the thes
 Layout (built once, as CasADi SX, and checked against its own index maps, :class:`NLPLayout`):
 
 * decision vector ``w = [X_0, U_0, S_0, X_1, U_1, S_1, ..., X_{N-1}, U_{N-1}, S_{N-1}, X_N]``
-  (stage-wise; S_j = (S_phi, S_theta) softens the tilt of X_{j+1}, followed by the M distance slacks D_j).  Without the slacks this is a
-  permutation of the W of (4.44)/(4.56) (which lists all U first, then all X); the stage-wise order is
-  the one FATROP and HPIPM need to see the optimal-control structure.  ``dim W = 4N + 12(N+1)`` as in
+  (stage-wise; S_j = (S_phi, S_theta) softens the tilt of X_{j+1}, followed by the M distance slacks D_j).
+  Without the slacks this is a permutation of the W of (4.44)/(4.56) (which lists all U first, then all X);
+  the stage-wise order is the one FATROP and HPIPM need to see the optimal-control structure.  ``dim W = 4N + 12(N+1)`` as in
   4.3.4, plus 2N slacks.
 * constraints ``g = [gap_0, init, tilt_0, gap_1, tilt_1, ..., gap_{N-1}, tilt_{N-1}]`` (each tilt_j followed
   by the M distance rows dist_j) with
@@ -420,7 +420,7 @@ class OCP:
     def _shift_g_index(self) -> np.ndarray:
         lay = self.layout
         index = np.arange(lay.n_g)
-        for block in (lay.costate, lay.g_tilt):
+        for block in (lay.costate, lay.g_tilt, lay.g_dist):
             index[block] = shift_stages(block)
         return index
 

@@ -50,5 +50,5 @@ from quadlib.simulation.formation.engine import recorded_bytes, run_formation
 from quadlib.simulation.formation.result import NOT_NMPC, FormationResult, desired_positions
 from quadlib.simulation.formation.scenario import CONTROLLERS, REFERENCE_MODES, AgentSpec, FormationScenario
 
-__all__ = ["AgentSpec", "CONTROLLERS", "ELECTION_RULES", "LeaderElection", "FormationResult", "FormationScenario", "NOT_NMPC", "REFERENCE_MODES",
-           "desired_positions", "recorded_bytes", "run_formation"]
+__all__ = ["AgentSpec", "CONTROLLERS", "ELECTION_RULES", "FormationResult", "FormationScenario", "LeaderElection",
+           "NOT_NMPC", "REFERENCE_MODES", "desired_positions", "recorded_bytes", "run_formation"]

@@ -140,8 +140,9 @@ class FollowerGuidance:
         the prediction is lost (``injector``, :class:`quadlib.simulation.faults.PredictionLoss`), from the
         leader's feedback state held constant (the naive scheme)
     injector : the follower's fault injector
-    x_ref, v_ref, errors : (K+1, 12), (K+1, n_e), (K+1, n_e) arrays (n_e = 3 planar, 4 3D) receiving row 0 of every horizon (the
-        follower's reference, its formation command v_i^ref (5.25) and its formation error from feedback)
+    x_ref, v_ref, errors : (K+1, 12), (K+1, n_e), (K+1, n_e) arrays (n_e = 3 planar, 4 3D) receiving row 0 of
+        every horizon (the follower's reference, its formation command v_i^ref (5.25) and its formation error
+        from feedback)
     horizons : optional (K, rows', 12) array (rows' >= rows) receiving every full reference horizon
     """
 
