@@ -12,6 +12,7 @@ place where backend names are looked up.
 """
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
@@ -87,6 +88,14 @@ class Backend(ABC):
     @abstractmethod
     def solve(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None) -> BackendResult:
         """Solve the NLP for parameters ``p`` from ``warm`` (shifted previous iterate) or the cold guess."""
+
+    def fork(self) -> Backend:
+        """A backend for one more NMPC of the same build (``NMPC(..., share=True)``): it shares this one's
+        built solvers and functions and has its own statistics, zeroed.  Backends that keep statistics in
+        a part of their own override it (see :class:`~quadlib.control.nmpc.sqp_solver.SQPBackend`)."""
+        twin = copy.copy(self)
+        twin.stats = dict.fromkeys(self.stats, 0)
+        return twin
 
     def reset(self) -> None:
         """Zero the statistics (the core forgets the warm start itself)."""

@@ -208,6 +208,12 @@ def c_compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
+def jit_environment() -> tuple[str, str | None, str]:
+    """What decides how a kernel is compiled and loaded here: ``$QUADLIB_NO_JIT``, the C compiler and the
+    cache folder (part of :func:`quadlib.control.nmpc.core.build_key`: a change means a new build)."""
+    return os.environ.get(NO_JIT_ENV, ""), c_compiler(), str(jit_cache_dir())
+
+
 def _source_and_entry(fn: ca.Function, cc: str) -> tuple[str, str]:
     """The generated C source of ``fn`` and the name of its cache file (hash of source, CasADi, compiler)."""
     gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})

@@ -15,16 +15,32 @@ counted (``nmpc_tilt_violations``).
 Yaw: the yaw reference of the horizon is unwrapped onto the current yaw (:func:`unwrap_yaw_reference`)
 before it enters the NLP, so the NMPC turns the short way (from psi = pi - 0.01 towards a reference of
 -pi + 0.01 it turns 0.02 rad, not 2 pi - 0.02; from psi = 6 pi towards 0 it does not turn at all).
+
+Identical NMPCs share one build (``NMPC(..., share=True)``, what a formation's agents do): the OCP, the
+backend's solvers and compiled kernels are built once per :func:`build_key` and kept in
+:data:`BUILD_CACHE`; every sharing NMPC gets a :meth:`~quadlib.control.nmpc.backend.Backend.fork` of the
+built backend, with its own warm start, counters and statistics.
+
+Threads and processes: the cache is per process (a Dask worker builds its own once) and its lock makes
+look-ups and builds safe from several threads; but NMPCs that share a build also share the solvers' work
+buffers, so they must be solved from one thread at a time (a fleet steps its agents in turn).  Give each
+thread its own NMPCs with ``share=False`` to solve them concurrently.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import threading
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, fields, is_dataclass
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
 from quadlib.control.nmpc import backend as registry
-from quadlib.control.nmpc.backend import BackendResult, Iterate
+from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate
+from quadlib.control.nmpc.codegen import jit_environment
 from quadlib.control.nmpc.ocp import OCP, TILT_VIOLATION_TOL
 from quadlib.control.nmpc.settings import NMPCSettings
 from quadlib.core.validate import finite_array
@@ -109,6 +125,98 @@ def unwrap_yaw_reference(x_ref: np.ndarray, psi: float) -> np.ndarray:
     return out
 
 
+# --- one build shared by identical NMPCs ---------------------------------------------------------------
+
+def _frozen(value: Any) -> Any:
+    """A hashable stand-in of ``value`` that tells apart what builds differently (types included: 50 and
+    50.0 are different solver options)."""
+    if is_dataclass(value) and not isinstance(value, type):
+        return (type(value).__qualname__, tuple((f.name, _frozen(getattr(value, f.name))) for f in fields(value)))
+    if isinstance(value, Mapping):
+        return ("dict", tuple(sorted((str(k), _frozen(v)) for k, v in value.items())))
+    if isinstance(value, (list, tuple)):
+        return (type(value).__name__, tuple(_frozen(v) for v in value))
+    if isinstance(value, np.ndarray):
+        return ("ndarray", value.dtype.str, value.shape, value.tobytes())
+    hash(value)                                           # anything else must be hashable as it is
+    return (type(value).__name__, value)
+
+
+def build_key(settings: NMPCSettings, params: QuadParams, limits: InputLimits) -> tuple:
+    """Everything that determines what :class:`NMPC` builds, frozen and hashable: every field of the settings
+    (horizon, dt, weights, integrator, backend, solver options, ...), the model parameters, the input
+    limits, the registered backend class, and the compilation environment
+    (:func:`~quadlib.control.nmpc.codegen.jit_environment`).  Two NMPCs share a build only if their keys
+    are equal."""
+    return (_frozen(settings), _frozen(params), _frozen(limits), registry.backend_class(settings.backend),
+            jit_environment())
+
+
+@dataclass
+class _Build:
+    """What identical NMPCs share: the OCP and the built backend they fork."""
+
+    ocp: OCP
+    backend: Backend
+
+
+class BuildCache:
+    """The builds of :class:`NMPC` shared by identical NMPCs (``share=True``), by :func:`build_key`.
+
+    Keeps the ``maxsize`` most recently used builds (an evicted build lives on in the NMPCs that use it).
+    ``builds`` / ``hits`` count look-ups that built / found a build.  A lock serialises look-ups and builds,
+    so threads may create NMPCs concurrently (see the module docstring for solving them).
+    """
+
+    def __init__(self, maxsize: int = 16) -> None:
+        self.maxsize = maxsize
+        self.builds = self.hits = 0
+        self._entries: OrderedDict[tuple, _Build] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, settings: NMPCSettings, params: QuadParams, limits: InputLimits) -> _Build:
+        """The build of these arguments, built now if there is none."""
+        key = build_key(settings, params, limits)
+        with self._lock:
+            build = self._entries.get(key)
+            if build is not None:
+                self._entries.move_to_end(key)
+                self.hits += 1
+                return build
+            ocp = OCP(settings, params, limits)
+            build = _Build(ocp, registry.backend_class(settings.backend)(ocp, settings))
+            self.builds += 1
+            self._entries[key] = build
+            while len(self._entries) > self.maxsize:
+                self._entries.popitem(last=False)
+            return build
+
+    def clear(self) -> None:
+        """Forget every build and zero the counts."""
+        with self._lock:
+            self._entries.clear()
+            self.builds = self.hits = 0
+
+
+#: The process's shared NMPC builds.
+BUILD_CACHE = BuildCache()
+_SHARING = contextvars.ContextVar("quadlib_nmpc_sharing", default=True)
+
+
+@contextlib.contextmanager
+def unshared() -> Iterator[None]:
+    """Within this block ``NMPC(..., share=True)`` builds its own NMPC as ``share=False`` does (the baseline
+    of the benchmark and of the tests that compare shared with unshared builds)."""
+    token = _SHARING.set(False)
+    try:
+        yield
+    finally:
+        _SHARING.reset(token)
+
+
 class NMPC:
     """The multiple-shooting NMPC (4.44)-(4.62), built once; :meth:`solve` per control period.
 
@@ -117,6 +225,8 @@ class NMPC:
     settings : :class:`~quadlib.control.nmpc.settings.NMPCSettings`
     params : model parameters of the prediction model (3.30)
     limits : input bounds (4.61) and the tilt bound of (4.62)
+    share : use the process's one build for these arguments (:data:`BUILD_CACHE`, built on first use) instead
+        of building a new one; this NMPC still has its own warm start, counters and backend statistics
 
     Attributes: ``ocp`` (the NLP, :class:`~quadlib.control.nmpc.ocp.OCP`), ``layout`` (its index maps),
     ``backend`` (the registered solver backend of ``settings.backend``; ``backend.stats`` counts its
@@ -125,14 +235,20 @@ class NMPC:
     """
 
     def __init__(self, settings: NMPCSettings = NMPCSettings(), params: QuadParams = QuadParams(),
-                 limits: InputLimits = InputLimits()) -> None:
+                 limits: InputLimits = InputLimits(), share: bool = False) -> None:
         if not isinstance(settings, NMPCSettings):
             raise ValueError(f"settings must be an NMPCSettings, got {type(settings).__name__}")
+        if not isinstance(share, bool):
+            raise ValueError(f"share must be a bool, got {share!r}")
         self.settings, self.params, self.limits = settings, params, limits
-        self.ocp = OCP(settings, params, limits)
+        if share and _SHARING.get():
+            build = BUILD_CACHE.get(settings, params, limits)
+            self.ocp, self.backend = build.ocp, build.backend.fork()
+        else:
+            self.ocp = OCP(settings, params, limits)
+            self.backend = registry.backend_class(settings.backend)(self.ocp, settings)
         self.layout = self.ocp.layout
         self.f_d = self.ocp.f_d
-        self.backend = registry.backend_class(settings.backend)(self.ocp, settings)
         self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0, "nmpc_tilt_violations": 0}
         self.reset()
 

@@ -8,6 +8,7 @@ a backup interior-point solver (the registered IPOPT backend) warm-started from 
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -84,6 +85,14 @@ class SQPSolver:
         self._backup = None
         if settings.solver_options:                     # they are the backup's: check them now
             self._backup = registry.backend_class(BACKUP_BACKEND)(ocp, settings)
+
+    def fork(self) -> SQPSolver:
+        """The same solver (functions, kernels, buffers) with its own statistics (see ``Backend.fork``)."""
+        twin = copy.copy(self)
+        twin.stats = dict.fromkeys(self.stats, 0)
+        if self._backup is not None:
+            twin._backup = self._backup.fork()
+        return twin
 
     # ---------------------------------------------------------------------------------------------
     def iterate(self, p: np.ndarray, x0: np.ndarray, warm: Iterate | None, converge: bool,
@@ -302,6 +311,12 @@ class SQPBackend(Backend):
         super().__init__(ocp, settings)
         self.solver = SQPSolver(ocp, settings, self.exact_hessian)
         self.stats = self.solver.stats
+
+    def fork(self) -> SQPBackend:
+        twin = super().fork()
+        twin.solver = self.solver.fork()
+        twin.stats = twin.solver.stats
+        return twin
 
     @property
     def kernel(self) -> RiccatiKernel | None:

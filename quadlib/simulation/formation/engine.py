@@ -45,7 +45,7 @@ def _leader_controller(sc: FormationScenario) -> Controller:
     """Cascade PD (4.1)-(4.13) or NMPC (section 4.3) on the leader's reference, as in a single-vehicle run."""
     if sc.leader.controller == "nmpc":
         from quadlib.control.nmpc import NMPC, NMPCController
-        return NMPCController(NMPC(sc.nmpc, sc.params, sc.limits), sc.reference)
+        return NMPCController(NMPC(sc.nmpc, sc.params, sc.limits, share=True), sc.reference)
     return CascadePD(sc.leader_gains, sc.reference, sc.dt, sc.params, sc.limits)
 
 
@@ -53,7 +53,7 @@ def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidan
     """Follower ``j``'s controller reading its reference from ``guidance``: NMPC (5.49)-(5.59) or PD (5.30)-(5.41)."""
     if sc.followers[j].controller == "nmpc":
         from quadlib.control.nmpc import NMPC, NMPCController
-        return NMPCController(NMPC(sc.follower_nmpc, sc.params, sc.limits), guidance)
+        return NMPCController(NMPC(sc.follower_nmpc, sc.params, sc.limits, share=True), guidance)
     return PDFollowerController(FollowerPD(sc.follower_gains, sc.dt, sc.params, sc.limits, sc.follower_pd_rate,
                                            sc.follower_feedforward_tau), guidance)
 
