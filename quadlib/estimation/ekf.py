@@ -16,8 +16,8 @@ Two points where we deliberately depart from the thesis's text (also stated in :
   angles swapped (plus one misplaced and one missing entry in the phi-dot row).  :func:`thesis_jacobian_4_77`
   reproduces it as printed so the notebook can show the difference; the filter never uses it.
 
-Update (4.71)-(4.73) with H of (4.78).  The gain is computed with a Cholesky solve (no explicit inverse) and
-the covariance update uses the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, algebraically equal to
+Update (4.71)-(4.73) with H of (4.78) (which selects states, so H P H^T, P H^T and K H are taken by indexing).
+The gain is computed with a linear solve (no explicit inverse) and the covariance update uses the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, algebraically equal to
 (4.73) for the optimal gain but symmetric and positive definite by construction; P is symmetrised and
 checked (Cholesky) after every prediction and update, and a :class:`CovarianceError` is raised if it stops
 being symmetric positive definite.
@@ -40,22 +40,24 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
+from quadlib.core.casadi_buffer import BufferedCall
 from quadlib.core.validate import finite_array, non_negative, positive, positive_int, psd_matrix, spd_matrix
 from quadlib.estimation.noise import Z_PSI, NoiseModel
+from quadlib.estimation.thesis_jacobian import (  # noqa: F401  (re-exported: the filter's Jacobian discussion)
+    THESIS_4_77_APPARENT_ORDER,
+    exact_continuous_jacobian,
+    jacobian_comparison,
+    thesis_jacobian_4_77,
+)
 from quadlib.vehicle.model import (
     MEASURED_STATES,
     N_INPUTS,
     N_STATES,
-    STATE_NAMES,
     THETA_SINGULAR,
     SingularityError,
     State,
-    casadi_dynamics,
     discrete_dynamics,
-    h_mes,
-    measurement_matrix,
     wrap_to_pi,
 )
 from quadlib.vehicle.params import QuadParams
@@ -171,16 +173,8 @@ def transition_function(params: QuadParams, dt: float, method: str = "euler", su
     x = ca.SX.sym("x", N_STATES)
     u = ca.SX.sym("u", N_INPUTS)
     x_next = f(x, u)
-    return ca.Function("ekf_transition", [x, u], [x_next, ca.jacobian(x_next, x)],
+    return ca.Function("ekf_transition", [x, u], [ca.densify(x_next), ca.densify(ca.jacobian(x_next, x))],
                        ["x", "u"], ["x_next", "Phi"])
-
-
-@lru_cache(maxsize=32)
-def _continuous_jacobian_function(params: QuadParams) -> ca.Function:
-    x = ca.SX.sym("x", N_STATES)
-    u = ca.SX.sym("u", N_INPUTS)
-    F = casadi_dynamics(params)(x, u)
-    return ca.Function("dF_dX", [x, u], [ca.jacobian(F, x)], ["x", "u"], ["A"])
 
 
 def discrete_transition_jacobian(x, u, params: QuadParams = QuadParams(), dt: float = 0.01,
@@ -192,127 +186,179 @@ def discrete_transition_jacobian(x, u, params: QuadParams = QuadParams(), dt: fl
     return np.asarray(Phi)
 
 
-def exact_continuous_jacobian(x, u, params: QuadParams = QuadParams()) -> np.ndarray:
-    """A = dF/dX (12, 12) of (3.30) at ``(x, u)`` (the quantity (4.67) defines), by CasADi AD."""
-    x = finite_array("x", x, (N_STATES,))
-    u = finite_array("u", u, (N_INPUTS,))
-    return np.asarray(_continuous_jacobian_function(params)(x, u))
-
-
-def thesis_jacobian_4_77(x, params: QuadParams = QuadParams()) -> np.ndarray:
-    """The hand-written Jacobian A of eq. (4.77), EXACTLY as printed (for comparison only).
-
-    The thesis lists its nonzero entries with 1-based indices A_{i,j}; entry A_{i,j} is stored here at
-    ``[i - 1, j - 1]``.  It depends on the state only (no thrust term).  It is *not* dF/dX of (3.30): see
-    :func:`jacobian_comparison`.
-    """
-    x = finite_array("x", x, (N_STATES,))
-    p = params
-    phi, theta = x[State.PHI], x[State.THETA]
-    pr, qr, rr = x[State.P], x[State.Q], x[State.R]
-    sf, cf, tt, ct, st = np.sin(phi), np.cos(phi), np.tan(theta), np.cos(theta), np.sin(theta)
-    printed = {  # (i, j) 1-based, as in (4.77)
-        (1, 4): 1.0,
-        (2, 5): 1.0,
-        (3, 6): 1.0,
-        (7, 8): -(p.Iz - p.Iy) / p.Ix * rr,
-        (7, 9): -(p.Iz - p.Iy) / p.Ix * qr,
-        (8, 7): -(p.Ix - p.Iz) / p.Iy * rr,
-        (8, 9): -(p.Ix - p.Iz) / p.Iy * pr,
-        (9, 7): -(p.Iy - p.Ix) / p.Iz * qr,
-        (9, 8): -(p.Iy - p.Ix) / p.Iz * pr,
-        (10, 7): 1.0,
-        (10, 8): sf * tt,
-        (10, 9): cf * tt,
-        (10, 10): cf * tt * qr,
-        (10, 11): -sf * tt * rr,
-        (11, 8): cf,
-        (11, 9): -sf,
-        (11, 10): -sf * qr - cf * rr,
-        (12, 8): sf / ct,
-        (12, 9): cf / ct,
-        (12, 10): cf / ct * qr - sf / ct * rr,
-        (12, 11): (sf * st * qr + cf * st * rr) / ct ** 2,
-    }
-    A = np.zeros((N_STATES, N_STATES))
-    for (i, j), value in printed.items():
-        A[i - 1, j - 1] = value
-    return A
-
-
-#: State order the thesis's (4.77) appears to use: rates (p q r) at 7-9, angles (phi theta psi) at 10-12.
-THESIS_4_77_APPARENT_ORDER = (State.X, State.Y, State.Z, State.XDOT, State.YDOT, State.ZDOT,
-                              State.P, State.Q, State.R, State.PHI, State.THETA, State.PSI)
-
-
-def _entry_name(i: int, j: int) -> str:
-    return f"d({STATE_NAMES[i]}')/d({STATE_NAMES[j]})"
-
-
-def _differences(A_thesis: np.ndarray, A_exact: np.ndarray, atol: float, order) -> list[dict]:
-    out = []
-    for a in range(N_STATES):
-        for b in range(N_STATES):
-            if abs(A_thesis[a, b] - A_exact[a, b]) > atol:
-                i, j = order[a], order[b]
-                out.append({"thesis_index": (a + 1, b + 1), "entry": _entry_name(i, j),
-                            "thesis": float(A_thesis[a, b]), "exact": float(A_exact[a, b]),
-                            "kind": ("missing" if A_thesis[a, b] == 0.0 else
-                                     "spurious" if A_exact[a, b] == 0.0 else "wrong value")})
-    return out
-
-
-def jacobian_comparison(x, u, params: QuadParams = QuadParams(), atol: float = 1e-12) -> dict:
-    """Compare the printed Jacobian (4.77) with the exact dF/dX of (3.30) at ``(x, u)``.
-
-    Returns a dict (JSON-able) with
-
-    * ``max_abs_diff`` and ``differing_entries`` for (4.77) read in the state order of (3.24), each entry a
-      dict ``{thesis_index (1-based), entry (e.g. "d(xdot')/d(theta)" for the row-xdot derivative of
-      (3.30) with respect to theta), thesis, exact, kind}`` with kind ``missing`` / ``spurious`` /
-      ``wrong value``;
-    * the same under the reading that (4.77) swapped the angles and the rates
-      (``THESIS_4_77_APPARENT_ORDER``): ``max_abs_diff_reordered``, ``differing_entries_reordered``;
-    * ``A_thesis``, ``A_exact`` as nested lists.
-
-    Choose a generic point (nonzero angles, rates and thrust): at hover many entries vanish on both sides.
-    """
-    A_thesis = thesis_jacobian_4_77(x, params)
-    A_exact = exact_continuous_jacobian(x, u, params)
-    natural = tuple(State)
-    perm = list(THESIS_4_77_APPARENT_ORDER)
-    A_exact_reordered = A_exact[np.ix_(perm, perm)]  # exact Jacobian written in the thesis's apparent order
-    diff = _differences(A_thesis, A_exact, atol, natural)
-    diff_r = _differences(A_thesis, A_exact_reordered, atol, THESIS_4_77_APPARENT_ORDER)
-    return {
-        "max_abs_diff": float(np.max(np.abs(A_thesis - A_exact))),
-        "n_differing": len(diff),
-        "differing_entries": diff,
-        "max_abs_diff_reordered": float(np.max(np.abs(A_thesis - A_exact_reordered))),
-        "n_differing_reordered": len(diff_r),
-        "differing_entries_reordered": diff_r,
-        "A_thesis": A_thesis.tolist(),
-        "A_exact": A_exact.tolist(),
-    }
-
-
 # --- the filter ---------------------------------------------------------------------------------------------
 
 def _check_spd(name: str, P: np.ndarray, stage: str) -> np.ndarray:
-    """Symmetrise ``P`` and check that it is symmetric positive definite; raise :class:`CovarianceError`."""
-    if not np.all(np.isfinite(P)):
-        raise CovarianceError(f"{name} became non-finite after the {stage}")
-    scale = max(float(np.max(np.abs(P))), 1e-300)
-    asym = float(np.max(np.abs(P - P.T))) / scale
-    if asym > 1e-8:
-        raise CovarianceError(f"{name} lost symmetry after the {stage} (relative asymmetry {asym:.3g})")
-    P = 0.5 * (P + P.T)
+    """Symmetrise the covariances ``P`` (n, 12, 12) and check that each is symmetric positive definite; raise
+    :class:`CovarianceError` naming ``name`` (``name[i]`` for filter i of a batch) otherwise."""
+    def which(bad: np.ndarray) -> str:
+        return name if P.shape[0] == 1 else f"{name}[{int(np.flatnonzero(bad)[0])}]"
+    finite = np.isfinite(P).all(axis=(1, 2))
+    if not finite.all():
+        raise CovarianceError(f"{which(~finite)} became non-finite after the {stage}")
+    PT = P.transpose(0, 2, 1)
+    scale = np.maximum(np.abs(P).max(axis=(1, 2)), 1e-300)
+    asym = np.abs(P - PT).max(axis=(1, 2)) / scale
+    if np.any(asym > 1e-8):
+        raise CovarianceError(f"{which(asym > 1e-8)} lost symmetry after the {stage} (relative asymmetry "
+                              f"{asym.max():.3g})")
+    P = 0.5 * (P + PT)
     try:
         np.linalg.cholesky(P)
     except np.linalg.LinAlgError:
-        raise CovarianceError(f"{name} is not positive definite after the {stage} "
-                              f"(smallest eigenvalue {np.linalg.eigvalsh(P).min():.3g})") from None
+        smallest = np.linalg.eigvalsh(P).min(axis=1)
+        raise CovarianceError(f"{which(smallest <= 0)} is not positive definite after the {stage} "
+                              f"(smallest eigenvalue {smallest.min():.3g})") from None
     return P
+
+
+#: The event counters of a filter (see :class:`EKF`).
+COUNTERS = ("ekf_predictions", "ekf_updates", "ekf_partial_updates", "ekf_rejected_nan", "ekf_rejected_gate")
+
+
+class EKFBatch:
+    """``n`` independent filters of one tuning and one model, stepped together: the equations of :class:`EKF`
+    (which is one row of a batch: there is one implementation), evaluated for every filter in one call.
+
+    ``x`` (n, 12) estimates, ``P`` (n, 12, 12) covariances, ``counts`` (per counter of :data:`COUNTERS`, an (n,)
+    int array), ``last_innovation`` (n, 6), ``last_status`` (n,) list.  :meth:`predict` and :meth:`update`
+    take one row per filter, or per filter of ``index`` (an int array selecting some filters) when given.
+    Filters are independent: a batch gives every filter exactly what it gives that filter alone (tested).
+    """
+
+    def __init__(self, settings: EKFSettings, params: QuadParams, x0: np.ndarray) -> None:
+        if not isinstance(settings, EKFSettings):
+            raise ValueError(f"settings must be an EKFSettings, got {type(settings).__name__}")
+        if not isinstance(params, QuadParams):
+            raise ValueError(f"params must be a QuadParams, got {type(params).__name__}")
+        x0 = finite_array("x0", x0)
+        if x0.ndim != 2 or x0.shape[1] != N_STATES or x0.shape[0] < 1:
+            raise ValueError(f"x0 must have shape (n, {N_STATES}) (one initial estimate per filter), got {x0.shape}")
+        self.settings, self.params = settings, params
+        self._transition = transition_function(params, settings.dt, settings.method, settings.substeps)
+        n = x0.shape[0]
+        self.x = np.array(x0, dtype=float)
+        self.P = np.repeat(np.asarray(settings.P0)[None], n, axis=0)
+        self.counts = {key: np.zeros(n, dtype=np.int64) for key in COUNTERS}
+        self.last_innovation = np.full((n, N_MEAS), np.nan)
+        self.last_status = [""] * n
+        self._kernels: dict[int, tuple] = {}
+
+    def _kernel(self, n: int) -> tuple:
+        """The transition (4.69)/(4.70) of ``n`` filters as one mapped call on fixed buffers: (call, X (n, 12),
+        U (n, 4), X_next (n, 12), Phi^T (n, 12, 12)) (a column-major 12 x 12n Phi is Phi_b^T row-major)."""
+        if n not in self._kernels:
+            bufs = [np.zeros((n, N_STATES)), np.zeros((n, N_INPUTS)), np.zeros((n, N_STATES)),
+                    np.zeros((n, N_STATES, N_STATES))]
+            self._kernels[n] = (BufferedCall(self._transition.map(n), bufs[:2], bufs[2:]), *bufs)
+        return self._kernels[n]
+
+    def __len__(self) -> int:
+        return self.x.shape[0]
+
+    @classmethod
+    def join(cls, filters) -> "EKFBatch":
+        """One batch holding the filters (:class:`EKF` of one ``settings`` object and equal ``params``); from
+        now on each filter is a row of it (same state, counters and behaviour, now stepped together)."""
+        filters = list(filters)
+        first = filters[0]
+        for f in filters:
+            if type(f) is not EKF or f.settings is not first.settings or f.params != first.params:
+                raise ValueError("EKFBatch.join: the filters must be plain EKFs of one EKFSettings object and "
+                                 "equal params")
+        batch = cls(first.settings, first.params, np.stack([f.x for f in filters]))
+        batch.P[:] = np.stack([f.P for f in filters])
+        for key in COUNTERS:
+            batch.counts[key][:] = [f.counters[key] for f in filters]
+        batch.last_innovation[:] = np.stack([f.last_innovation for f in filters])
+        batch.last_status = [f.last_status for f in filters]
+        for row, f in enumerate(filters):
+            f._attach(batch, row)
+        return batch
+
+    def _rows(self, index) -> np.ndarray:
+        return np.arange(len(self)) if index is None else np.asarray(index, dtype=np.intp)
+
+    def predict(self, u, index=None) -> None:
+        """Prediction step of every (or every ``index``) filter: X^- = f(X^+, U) (4.69), P^- = Phi P^+ Phi^T +
+        Q_xi (4.70) with Phi = df/dX; ``u`` (n, 4) the inputs applied over the coming period [N, N m]."""
+        rows = self._rows(index)
+        u = finite_array("u", u, (rows.size, N_INPUTS))
+        call, x_in, u_in, x_next, Phi_t = self._kernel(rows.size)                # one call for all filters
+        x_in[:], u_in[:] = self.x[rows], u
+        if not call() or not np.all(np.isfinite(x_next)):
+            raise FloatingPointError("EKF predicted state became non-finite")
+        theta = x_next[:, State.THETA]
+        if np.any(np.abs(theta) >= THETA_SINGULAR):
+            raise SingularityError(f"EKF estimate reached the Euler-angle singularity (theta_hat = "
+                                   f"{theta[np.argmax(np.abs(theta))]:.4f} rad)")
+        P = np.matmul(np.matmul(Phi_t.transpose(0, 2, 1), self.P[rows]), Phi_t) + self.settings.Q_per_sample
+        self.P[rows] = _check_spd("P", P, "prediction (4.70)")
+        self.x[rows] = x_next
+        self.counts["ekf_predictions"][rows] += 1
+
+    def update(self, z, index=None) -> list[str]:
+        """Measurement update (4.71)-(4.73) of every (or every ``index``) filter with ``z`` (n, 6) =
+        ``[x y z phi theta psi]`` rows [m, m, m, rad, rad, rad]; returns each filter's status (see :class:`EKF`)."""
+        rows = self._rows(index)
+        try:
+            z = np.asarray(z, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"z must be a numeric array of shape ({N_MEAS},), got {z!r}") from exc
+        if z.shape != (rows.size, N_MEAS):
+            raise ValueError(f"z must have shape ({N_MEAS},) [x y z phi theta psi] per filter, got shape {z.shape}")
+        s = self.settings
+        self.last_innovation[rows] = np.nan
+        ok = np.isfinite(z)
+        usable = ok.any(axis=1) & (ok.all(axis=1) | bool(s.partial_updates))
+        self._count(rows[~usable], "rejected_nan")
+        groups = {}                                     # filters with the same finite components, fused together
+        for i in np.flatnonzero(usable):
+            groups.setdefault(ok[i].tobytes(), []).append(i)
+        for members in groups.values():
+            members = np.asarray(members)
+            self._fuse(rows[members], z[members], np.flatnonzero(ok[members[0]]))
+        return [self.last_status[r] for r in rows]
+
+    def _fuse(self, rows: np.ndarray, z: np.ndarray, comps: np.ndarray) -> None:
+        """(4.71)-(4.73) for the filters ``rows`` whose measurements ``z`` have the finite components ``comps``.
+
+        H of (4.78) selects states, so H P H^T, P H^T and K H are taken by indexing (exactly the products)."""
+        s, meas = self.settings, np.asarray(MEASURED_STATES)[comps]
+        x, P = self.x[rows], self.P[rows]
+        R = s.R[np.ix_(comps, comps)]
+        nu = z[:, comps] - x[:, meas]                                          # innovation of (4.72)
+        psi = np.flatnonzero(comps == Z_PSI)
+        nu[:, psi] = wrap_to_pi(nu[:, psi])                                    # heading innovation in (-pi, pi]
+        S = P[:, meas][:, :, meas] + R                                         # innovation covariance of (4.71)
+        self.last_innovation[rows[:, None], comps] = nu
+        gated = np.zeros(rows.size, dtype=bool)
+        if s.innovation_gate_sigma is not None:
+            gated = np.any(np.abs(nu) > s.innovation_gate_sigma * np.sqrt(np.diagonal(S, axis1=1, axis2=2)), axis=1)
+            self._count(rows[gated], "rejected_gate")
+        go = ~gated
+        if not go.any():
+            return
+        rows, x, P, nu, S = rows[go], x[go], P[go], nu[go], S[go]
+        PHt = P[:, :, meas]
+        K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)    # (4.71): K = P H^T S^-1
+        self.x[rows] = x + np.matmul(K, nu[:, :, None])[:, :, 0]              # (4.72)
+        IKH = np.broadcast_to(np.eye(N_STATES), P.shape).copy()
+        IKH[:, :, meas] -= K                                                   # I - K H
+        KRKt = np.matmul(np.matmul(K, R), K.transpose(0, 2, 1))
+        self.P[rows] = _check_spd("P", np.matmul(np.matmul(IKH, P), IKH.transpose(0, 2, 1)) + KRKt,
+                                  "update (4.73, Joseph form)")
+        self.counts["ekf_updates"][rows] += 1
+        partial = comps.size < N_MEAS
+        if partial:
+            self.counts["ekf_partial_updates"][rows] += 1
+        for r in rows:
+            self.last_status[r] = "partial" if partial else "fused"
+
+    def _count(self, rows: np.ndarray, status: str) -> None:
+        self.counts[f"ekf_{status}"][rows] += 1
+        for r in rows:
+            self.last_status[r] = status
 
 
 class EKF:
@@ -333,47 +379,57 @@ class EKF:
     last_innovation : last innovation nu = z - h_mes(x^-) (6,), NaN where not fused
     last_status : ``'fused'``, ``'partial'``, ``'rejected_nan'`` or ``'rejected_gate'``
 
-    In the closed loop of :func:`quadlib.simulation.closed_loop.run_closed_loop` the filter is called
-    ``update(z_k)`` then
+    The filter is one row of an :class:`EKFBatch` (its own batch of one, or a fleet's after
+    :meth:`EKFBatch.join`); ``x`` and ``P`` are views of that row.  In the closed loop of
+    :func:`quadlib.simulation.closed_loop.run_closed_loop` the filter is called ``update(z_k)`` then
     ``predict(u_k)`` once per control period.
     """
 
     def __init__(self, settings: EKFSettings, params: QuadParams = QuadParams(), x0=None) -> None:
-        if not isinstance(settings, EKFSettings):
-            raise ValueError(f"settings must be an EKFSettings, got {type(settings).__name__}")
-        if not isinstance(params, QuadParams):
-            raise ValueError(f"params must be a QuadParams, got {type(params).__name__}")
         if x0 is None:
             raise ValueError("x0 (initial estimate, shape (12,)) is required")
-        self.settings = settings
-        self.params = params
-        self._transition = transition_function(params, settings.dt, settings.method, settings.substeps)
-        self._H = measurement_matrix()
-        self._I = np.eye(N_STATES)
-        self.x = finite_array("x0", x0, (N_STATES,)).copy()
-        self.P = np.array(settings.P0)
-        self.counters = {"ekf_predictions": 0, "ekf_updates": 0, "ekf_partial_updates": 0,
-                         "ekf_rejected_nan": 0, "ekf_rejected_gate": 0}
-        self.last_innovation = np.full(N_MEAS, np.nan)
-        self.last_status = ""
+        x0 = finite_array("x0", x0, (N_STATES,))
+        self._attach(EKFBatch(settings, params, x0[None]), 0)
+        self.settings, self.params = settings, params
+
+    def _attach(self, batch: EKFBatch, row: int) -> None:
+        self._batch, self._row = batch, row
+        self._index = None if len(batch) == 1 else np.array([row])
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._batch.x[self._row]
+
+    @x.setter
+    def x(self, value) -> None:
+        self._batch.x[self._row] = value
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._batch.P[self._row]
+
+    @P.setter
+    def P(self, value) -> None:
+        self._batch.P[self._row] = value
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {key: int(v[self._row]) for key, v in self._batch.counts.items()}
+
+    @property
+    def last_innovation(self) -> np.ndarray:
+        return self._batch.last_innovation[self._row]
+
+    @property
+    def last_status(self) -> str:
+        return self._batch.last_status[self._row]
 
     def predict(self, u) -> None:
         """Prediction step: X^- = f(X^+, U) (4.69), P^- = Phi P^+ Phi^T + Q_xi (4.70) with Phi = df/dX.
 
         ``u`` is the input applied over the coming period, [T M_phi M_theta M_psi] in [N, N m, N m, N m].
         """
-        u = finite_array("u", u, (N_INPUTS,))
-        x_next, Phi = self._transition(self.x, u)
-        x_next = np.asarray(x_next).reshape(N_STATES)
-        Phi = np.asarray(Phi)
-        if not np.all(np.isfinite(x_next)):
-            raise FloatingPointError("EKF predicted state became non-finite")
-        if abs(x_next[State.THETA]) >= THETA_SINGULAR:
-            raise SingularityError(f"EKF estimate reached the Euler-angle singularity (theta_hat = "
-                                   f"{x_next[State.THETA]:.4f} rad)")
-        self.P = _check_spd("P", Phi @ self.P @ Phi.T + self.settings.Q_per_sample, "prediction (4.70)")
-        self.x = x_next
-        self.counters["ekf_predictions"] += 1
+        self._batch.predict(finite_array("u", u, (N_INPUTS,))[None], self._index)
 
     def update(self, z) -> str:
         """Measurement update (4.71)-(4.73) with ``z = [x y z phi theta psi]`` (6,) [m, m, m, rad, rad, rad].
@@ -387,39 +443,7 @@ class EKF:
             raise ValueError(f"z must be a numeric array of shape ({N_MEAS},), got {z!r}") from exc
         if z.shape != (N_MEAS,):
             raise ValueError(f"z must have shape ({N_MEAS},) [x y z phi theta psi], got shape {z.shape}")
-        self.last_innovation = np.full(N_MEAS, np.nan)
-        ok = np.isfinite(z)
-        if not ok.any() or (not ok.all() and not self.settings.partial_updates):
-            return self._reject("rejected_nan")
-        rows = np.flatnonzero(ok)
-        H = self._H[rows]
-        R = self.settings.R[np.ix_(rows, rows)]
-        nu = z[rows] - h_mes(self.x)[rows]                         # innovation of (4.72)
-        psi_row = np.flatnonzero(rows == Z_PSI)
-        nu[psi_row] = wrap_to_pi(nu[psi_row])                       # heading innovation in (-pi, pi]
-        S = H @ self.P @ H.T + R                                    # innovation covariance of (4.71)
-        gate = self.settings.innovation_gate_sigma
-        if gate is not None and np.any(np.abs(nu) > gate * np.sqrt(np.diag(S))):
-            self.last_innovation[rows] = nu
-            return self._reject("rejected_gate")
-        PHt = self.P @ H.T
-        K = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), PHt.T).T   # (4.71): K = P H^T S^-1
-        self.x = self.x + K @ nu                                           # (4.72)
-        IKH = self._I - K @ H
-        self.P = _check_spd("P", IKH @ self.P @ IKH.T + K @ R @ K.T, "update (4.73, Joseph form)")
-        self.last_innovation[rows] = nu
-        self.counters["ekf_updates"] += 1
-        if rows.size < N_MEAS:
-            self.counters["ekf_partial_updates"] += 1
-            self.last_status = "partial"
-        else:
-            self.last_status = "fused"
-        return self.last_status
-
-    def _reject(self, status: str) -> str:
-        self.counters[f"ekf_{status}"] += 1
-        self.last_status = status
-        return status
+        return self._batch.update(z[None], self._index)[0]
 
     @property
     def std(self) -> np.ndarray:

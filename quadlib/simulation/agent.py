@@ -28,9 +28,11 @@ Random numbers: each agent draws its measurement and process noise from its own 
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 from dataclasses import dataclass, field
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Iterator, Protocol, Sequence
 
 import numpy as np
 
@@ -177,13 +179,22 @@ class Agent:
         self.feedback = self.state
         self.command = None
 
-    def sense(self, k: int) -> np.ndarray:
-        """Step 1 at sample ``k``: measure (with faults), fuse, record; returns the feedback state."""
+    def measure(self, k: int) -> np.ndarray | None:
+        """The measurement of step 1 at sample ``k`` (with faults), recorded; ``None`` without a noise model."""
+        if self.noise is None:
+            return None
+        z = self.injector.measure(k, self.noise.measure(self.state, self.rng))
+        self.trace.z[k] = z
+        return z
+
+    def sense(self, k: int, fused: bool = False) -> np.ndarray:
+        """Step 1 at sample ``k``: measure (with faults), fuse, record; returns the feedback state.
+
+        ``fused``: the fleet has already measured and fused (its batched filters, :class:`Fleet`)."""
         tr, est = self.trace, self.estimator
-        if self.noise is not None:
-            z = self.injector.measure(k, self.noise.measure(self.state, self.rng))
-            tr.z[k] = z
-            if est is not None:
+        if not fused:
+            z = self.measure(k)
+            if z is not None and est is not None:
                 est.update(z)
         if est is not None:
             tr.x_hat[k], tr.P_diag[k] = est.x, np.diag(est.P)
@@ -192,13 +203,13 @@ class Agent:
             self.feedback = self.state
         return self.feedback
 
-    def act(self, k: int, t: float) -> np.ndarray:
+    def act(self, k: int, t: float, fused: bool = False) -> np.ndarray:
         """Steps 1-2 at control step ``k``, time ``t`` [s]: sense, guidance, control, input faults, record.
 
-        Returns the input the plant receives.
+        Returns the input the plant receives.  ``fused``: as in :meth:`sense`.
         """
         tr, controller = self.trace, self.controller
-        x_fb = self.sense(k)
+        x_fb = self.sense(k, fused)
         if self.guidance is not None:
             self.guidance.update(k, t, x_fb)
         u = controller(t, x_fb)
@@ -213,13 +224,14 @@ class Agent:
                 tr.signals.setdefault(key, []).append(val)
         return tr.u[k]
 
-    def settle(self, k: int, x_next: np.ndarray) -> None:
-        """Step 4 after the plant moved to ``x_next``: process noise, record, the estimator predicts."""
+    def settle(self, k: int, x_next: np.ndarray, predict: bool = True) -> None:
+        """Step 4 after the plant moved to ``x_next``: process noise, record, the estimator predicts (unless
+        ``predict`` is false: the fleet's batched filters predict)."""
         if self.noise is not None:
             x_next = self.noise.disturb(x_next, self.dt, self.rng)
         self.state = x_next
         self.trace.x[k + 1] = x_next
-        if self.estimator is not None:
+        if self.estimator is not None and predict:
             self.estimator.predict(self.command)
 
     def counters(self, faults: bool) -> dict[str, int]:
@@ -232,22 +244,61 @@ class Agent:
         return out
 
 
+_BATCHING = contextvars.ContextVar("quadlib_fleet_batching", default=True)
+
+
+@contextlib.contextmanager
+def unbatched() -> Iterator[None]:
+    """Within this block a new :class:`Fleet` steps every agent's filter on its own (the baseline of the
+    benchmark and of the tests that compare the batched step with it)."""
+    token = _BATCHING.set(False)
+    try:
+        yield
+    finally:
+        _BATCHING.reset(token)
+
+
+def _joinable(agents: Sequence[Agent]) -> bool:
+    """Every agent has a measurement model and a plain EKF of one settings object and model (one batch)."""
+    from quadlib.estimation.ekf import EKF
+    filters = [a.estimator for a in agents]
+    return (len(agents) > 1 and all(a.noise is not None and type(f) is EKF for a, f in zip(agents, filters))
+            and all(f.settings is filters[0].settings and f.params == filters[0].params for f in filters))
+
+
 class Fleet:
     """Identical agents (same ``params``, same control period ``dt``) stepped together (module docstring).
 
     ``params`` are the PLANT's parameters (with a model mismatch they differ from the controllers' nominal ones).
+    When every agent has an EKF of the same tuning (a formation with estimators), the filters are joined into one
+    :class:`quadlib.estimation.ekf.EKFBatch`: every agent measures, the batch fuses all measurements in one call,
+    then the agents act in order; after the plants move, the batch predicts for all.  Each agent's measurement
+    depends on its own state and generator only, so this gives exactly what sensing agent by agent gives
+    (tested); :func:`unbatched` turns it off.
     """
 
     def __init__(self, agents: Sequence[Agent], params: QuadParams, dt: float, substeps: int,
                  integrator: str = "rk4") -> None:
         self.agents = tuple(agents)
         self.params, self.dt, self.substeps, self.integrator = params, dt, substeps, integrator
+        self.filters = None
+        if _BATCHING.get() and _joinable(self.agents):
+            from quadlib.estimation.ekf import EKFBatch
+            self.filters = EKFBatch.join([a.estimator for a in self.agents])
+
+    def _sense(self, k: int) -> bool:
+        """With batched filters: every agent measures, the batch fuses; ``True`` if it did."""
+        if self.filters is None:
+            return False
+        self.filters.update(np.stack([a.measure(k) for a in self.agents]))
+        return True
 
     def step(self, k: int, t: float) -> None:
         """Control period ``k`` at time ``t`` [s]: every agent senses and acts in order, the plants move, each
         agent settles."""
         agents = self.agents
-        u = [a.act(k, t) for a in agents]
+        fused = self._sense(k)
+        u = [a.act(k, t, fused) for a in agents]
         accel = None
         if any(a.wind is not None for a in agents):            # F_wind / m, earth frame [m/s^2]
             accel = np.stack([np.zeros(3) if a.wind is None else a.wind.force() / self.params.m for a in agents])
@@ -259,7 +310,9 @@ class Fleet:
             x_next = plant_step(np.stack([a.state for a in agents]), np.stack(u), self.dt, self.params,
                                 self.substeps, self.integrator, external_accel=accel)
         for a, x in zip(agents, x_next):
-            a.settle(k, x)
+            a.settle(k, x, predict=self.filters is None)
+        if self.filters is not None:
+            self.filters.predict(np.stack([a.command for a in agents]))
 
     def run(self, t: np.ndarray, after_step: Callable[[int], None] | None = None) -> None:
         """Reset the controllers, step through the sample times ``t`` (K+1,), then sense the last sample."""
@@ -270,5 +323,6 @@ class Fleet:
             self.step(k, t[k])
             if after_step is not None:
                 after_step(k)
+        fused = self._sense(n_steps)
         for a in self.agents:
-            a.sense(n_steps)
+            a.sense(n_steps, fused)

@@ -12,6 +12,7 @@ share the same equations by construction.
 """
 from __future__ import annotations
 
+import threading
 from enum import IntEnum
 from functools import lru_cache
 from typing import Callable
@@ -19,6 +20,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from quadlib.core.casadi_buffer import BufferedCall
 from quadlib.core.validate import finite_array, positive, positive_int
 from quadlib.vehicle.params import QuadParams
 
@@ -242,6 +244,25 @@ def disturbed_discrete_dynamics(params: QuadParams, dt: float, substeps: int, in
     return ca.Function("f_dist", [x, u, a], [xn], ["x", "u", "a"], ["x_next"])
 
 
+_PLANT_CALLS = threading.local()          # per thread: the buffers of a call are written, then read
+
+
+def _plant_call(params: QuadParams, dt: float, substeps: int, integrator: str, n: int, disturbed: bool) -> tuple:
+    """The plant of ``n`` vehicles over one period as one mapped call on fixed buffers (this thread's):
+    (call, [X (n, 12), U (n, 4)(, A (n, 3))], X_next (n, 12)).  The functions are :func:`discrete_dynamics` /
+    :func:`disturbed_discrete_dynamics` (one definition of (3.30)), evaluated column by column."""
+    calls = _PLANT_CALLS.__dict__.setdefault("calls", {})
+    key = (params, dt, substeps, integrator, n, disturbed)
+    if key not in calls:
+        if disturbed:
+            fn, widths = disturbed_discrete_dynamics(params, dt, substeps, integrator), (N_STATES, N_INPUTS, 3)
+        else:
+            fn, widths = discrete_dynamics(params, dt, integrator, substeps), (N_STATES, N_INPUTS)
+        inputs, out = [np.zeros((n, w)) for w in widths], np.zeros((n, N_STATES))
+        calls[key] = (BufferedCall(fn.map(n), inputs, [out]), inputs, out)
+    return calls[key]
+
+
 def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, substeps: int | None = None,
                integrator: str = "rk4", external_accel: np.ndarray | None = None) -> np.ndarray:
     """Integrate the plant over one control period ``dt`` [s] (zero-order-hold input).
@@ -256,16 +277,19 @@ def plant_step(x: np.ndarray, u: np.ndarray, dt: float, params: QuadParams, subs
     """
     _check_integrator(integrator)
     n_sub = substeps or plant_substeps(dt, integrator)
-    if external_accel is None:
-        step = discrete_dynamics(params, float(dt), integrator, n_sub)
-        x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T)).T.reshape(np.shape(x))
-    else:
+    shape = np.shape(x)
+    args = [np.asarray(x, float).reshape(-1, N_STATES), np.asarray(u, float).reshape(-1, N_INPUTS)]
+    if external_accel is not None:
         accel = np.asarray(external_accel, float)
-        if accel.shape != np.shape(x)[:-1] + (3,):
-            raise ValueError(f"external_accel must have shape {np.shape(x)[:-1] + (3,)} (one [a_x a_y a_z] in "
+        if accel.shape != shape[:-1] + (3,):
+            raise ValueError(f"external_accel must have shape {shape[:-1] + (3,)} (one [a_x a_y a_z] in "
                              f"m/s^2 per state), got {accel.shape}")
-        step = disturbed_discrete_dynamics(params, float(dt), n_sub, integrator)
-        x_next = np.asarray(step(np.asarray(x, float).T, np.asarray(u, float).T, accel.T)).T.reshape(np.shape(x))
+        args.append(accel.reshape(-1, 3))
+    call, inputs, out = _plant_call(params, float(dt), n_sub, integrator, args[0].shape[0], external_accel is not None)
+    for buf, a in zip(inputs, args):
+        buf[:] = a
+    call()
+    x_next = out.copy().reshape(shape)
     check_not_singular(x_next[..., State.THETA], "plant_step")
     if not np.all(np.isfinite(x_next)):
         raise FloatingPointError("plant state became non-finite")

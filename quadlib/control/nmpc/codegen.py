@@ -35,8 +35,9 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
-import numpy as np
 import platformdirs
+
+from quadlib.core.casadi_buffer import BufferedCall, check_size  # noqa: F401  (re-exported)
 
 logger = logging.getLogger(__name__)
 
@@ -57,12 +58,6 @@ _NEW_FILE_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | _CLOEXEC
 
 class UnsafeCacheError(OSError):
     """The cache folder (or a folder above it) could be written by someone else."""
-
-
-def check_size(name: str, got: tuple, expected: tuple) -> None:
-    """Raise ``AssertionError`` naming ``name`` unless the sizes agree (no blind slicing)."""
-    if tuple(got) != tuple(expected):
-        raise AssertionError(f"NMPC: {name} has size {tuple(got)}, expected {tuple(expected)}")
 
 
 def jit_cache_dir() -> Path:
@@ -270,41 +265,3 @@ def compile_function(fn: ca.Function) -> tuple[ca.Function, str]:
         return fn, f"vm: {type(exc).__name__}: {str(exc)[:200]}"
     finally:
         os.close(folder_fd)
-
-
-class BufferedCall:
-    """Evaluate a CasADi function on fixed NumPy arrays in place (CasADi's buffer interface).
-
-    ``inputs``/``outputs`` are C-contiguous float arrays with the functions's numbers of nonzeros; the
-    function reads and writes them directly (no conversion per call).  Falls back to ordinary calls when
-    the buffer interface is not available.
-    """
-
-    def __init__(self, fn: ca.Function, inputs: list[np.ndarray], outputs: list[np.ndarray]) -> None:
-        for i, a in enumerate(inputs):
-            check_size(f"{fn.name()} input {i}", (a.size,), (fn.nnz_in(i),))
-        for i, a in enumerate(outputs):
-            check_size(f"{fn.name()} output {i}", (a.size,), (fn.nnz_out(i),))
-        self.fn, self._ins, self._outs = fn, inputs, outputs
-        try:
-            buf, self._trigger = fn.buffer()
-            for i, a in enumerate(inputs):
-                buf.set_arg(i, memoryview(a.reshape(-1)))
-            for i, a in enumerate(outputs):
-                buf.set_res(i, memoryview(a.reshape(-1)))
-            self._buffer = buf
-        except (AttributeError, RuntimeError, TypeError, NotImplementedError):
-            self._buffer = None
-
-    def __call__(self) -> bool:
-        """Evaluate; ``False`` if the function reported an error."""
-        if self._buffer is not None:
-            self._trigger()
-            return self._buffer.ret() == 0
-        res = self.fn(*[a.reshape(-1) for a in self._ins])
-        res = res if isinstance(res, (list, tuple)) else [res]
-        for out, r in zip(self._outs, res):
-            out.reshape(-1)[:] = np.asarray(r).ravel()
-        return True
-
-
