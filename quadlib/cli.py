@@ -52,13 +52,14 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("-p", "--parameter", nargs=2, action="append", metavar=("NAME", "VALUE"),
                      help="a notebook parameter (as papermill's -p); a name the notebooks do not declare is an "
                           "error")
-    bench = sub.add_parser("bench", help="NMPC backend and GA benchmark (writes results/bench.json); "
+    bench = sub.add_parser("bench", help="NMPC backend, GA and formation-speed benchmark (writes results/bench.json); "
                                          "'bench ga': the PD tuners compared (results/ga_comparison.json)")
     bench.add_argument("what", nargs="?", choices=("all", "ga"), default="all", help="which benchmark")
     bench.add_argument("--quick", action="store_true", help="short benchmark for CI")
     bench.add_argument("--output", type=Path, default=None, help="JSON file (default results/bench.json)")
-    bench.add_argument("--only", choices=("study",), default=None,
-                       help="run only this section and update it in the JSON file (study: runs/s serial vs Dask)")
+    bench.add_argument("--only", choices=("study", "formation"), default=None,
+                       help="run only this section and update it in the JSON file (study: runs/s serial vs Dask; "
+                            "formation: the formation engine's speed, 3 and 20 agents)")
     study = sub.add_parser("study", help="run a named parameter study on Dask (rows in a Parquet store)")
     study.add_argument("name", nargs="?", help="study name (--list shows them)")
     study.add_argument("--quick", action="store_true", help="the study's quick size (CI)")
@@ -81,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
             from quadlib.reproduction.bench import study_main
 
             return study_main(quick=args.quick, output=args.output)
+        if args.only == "formation":
+            from quadlib.reproduction.bench_formation import main as formation_main
+
+            return formation_main(quick=args.quick, output=args.output)
         from quadlib.reproduction.bench import main as bench_main
         from quadlib.reproduction.bench import main_ga
 

@@ -499,12 +499,15 @@ def main(quick: bool = False, output: Path | None = None) -> int:
         res["study"] = {"skipped": "quick mode (python -m quadlib bench --only study --quick)"}
     else:
         ok &= _section(res, "study", benchmark_study, **STUDY_FULL)
+    from quadlib.reproduction import bench_formation                     # formation speed (issue 15)
+    ok &= bench_formation.run_section(res, quick)
     if "backends" in res["single"]:
         res["targets"] = evaluate_targets(res["single"], res["formation"], default_backend)
     res["machine"]["load_average_end"] = list(os.getloadavg())
     path = write_json_atomic(res, Path(output) if output is not None else RESULTS_DIR / "bench.json")
     _print_tables(res)
     _print_study(res)
+    bench_formation.print_section(res["formation_speed"])
     log.info(f"\nwrote {path}")
     return 0 if ok else 1
 
