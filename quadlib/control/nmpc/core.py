@@ -249,6 +249,7 @@ class NMPC:
             self.backend = registry.backend_class(settings.backend)(self.ocp, settings)
         self.layout = self.ocp.layout
         self.f_d = self.ocp.f_d
+        self._u_min, self._u_max = limits.u_min, limits.u_max
         self.counters = {"nmpc_failures": 0, "nmpc_fallbacks": 0, "nmpc_tilt_violations": 0}
         self.reset()
 
@@ -291,18 +292,19 @@ class NMPC:
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (N_STATES,):
             raise ValueError(f"x0 must have shape ({N_STATES},) (state of eq. 3.24), got shape {x0.shape}")
-        x_ref = finite_array("x_ref", x_ref)
+        real = isinstance(x_ref, np.ndarray) and x_ref.dtype.kind in "fiu"
+        x_ref = np.asarray(x_ref, dtype=float) if real else finite_array("x_ref", x_ref)
         if x_ref.shape != (N + 1, N_STATES):
             raise ValueError(f"x_ref must have shape (N+1, 12) = ({N + 1}, {N_STATES}) (reference matrix R_X(k) "
                              f"of (4.38), rows = time), got shape {x_ref.shape}")
-        if bad := out_of_range(x_ref):
-            raise ValueError(f"x_ref must lie within the NMPC's state range (STATE_RANGE): {bad}")
+        if not (np.abs(x_ref) < _STATE_LIMIT).all():              # one pass: non-finite or out of range
+            finite_array("x_ref", x_ref)
+            raise ValueError(f"x_ref must lie within the NMPC's state range (STATE_RANGE): {out_of_range(x_ref)}")
         shifted = None if self.iterate is None else self.ocp.shift(self.iterate)
-        if not np.all(np.isfinite(x0)):
-            return self._fallback(shifted, x0, BackendResult(False, "non-finite feedback state", 0, None), t_start)
-        if bad := out_of_range(x0):
-            return self._fallback(shifted, x0, BackendResult(False, f"feedback state out of range: {bad}", 0, None),
-                                  t_start)
+        if not (np.abs(x0) < _STATE_LIMIT).all():
+            why = f"feedback state out of range: {out_of_range(x0)}" if np.all(np.isfinite(x0)) \
+                else "non-finite feedback state"
+            return self._fallback(shifted, x0, BackendResult(False, why, 0, None), t_start)
         p = self.ocp.parameter_vector(x0, unwrap_yaw_reference(x_ref, x0[State.PSI]))
         try:
             res = self.backend.solve(p, x0, shifted if self.settings.warm_start else None)
@@ -321,7 +323,7 @@ class NMPC:
     def _solution(self, w: np.ndarray, success: bool, res: BackendResult, t_start: float, cost: float,
                   fallback: bool = False) -> NMPCSolution:
         X, U = self.ocp.unpack(w)
-        u = np.clip(U[0], self.limits.u_min, self.limits.u_max)  # IPOPT may relax bounds by ~1e-8
+        u = np.clip(U[0], self._u_min, self._u_max)  # IPOPT may relax bounds by ~1e-8
         return NMPCSolution(u=u, U=U, X=X, success=success, status=res.status, iterations=res.iterations,
                             solve_time=time.perf_counter() - t_start, cost=cost, fallback=fallback,
                             qp_iterations=res.qp_iterations, tilt_violation=self.ocp.tilt_violation(w))
