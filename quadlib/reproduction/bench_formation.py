@@ -17,7 +17,8 @@ Per run: ``setup_s`` (building the controllers and filters, with the NMPC build 
 compiled kernels come from the on-disk JIT cache), ``loop_s`` (the simulation loop), the real-time factor
 with and without setup, the NMPC solve per agent and period (``NMPC.solve``'s own wall time) and the rest of
 the per-agent cost, the process's CPU seconds and the load average (the machine is shared: a loaded machine
-gives this process less than a core, ``cpu_share`` < 1).  Wall-clock numbers depend on the machine and its
+gives this process less than a core, ``cpu_share`` < 1; ``rtf_cpu_with_setup`` = simulated seconds per CPU
+second is what a core of its own would give, up to the cache effects of sharing one).  Wall-clock numbers depend on the machine and its
 load; the ratios against the baseline are the point.
 """
 from __future__ import annotations
@@ -90,7 +91,7 @@ def measure(scenario, baseline: bool) -> dict:
             "total_s": total, "rtf_without_setup": t_final / loop, "rtf_with_setup": t_final / total,
             "per_agent_period_ms": per_agent_ms, "nmpc_solve_per_agent_period_ms": solve_ms,
             "rest_per_agent_period_ms": per_agent_ms - solve_ms, "nmpc_share": solve_ms / per_agent_ms,
-            "cpu_s": cpu, "cpu_share": cpu / total, "load_average": [load0, os.getloadavg()[0]],
+            "cpu_s": cpu, "cpu_share": cpu / total, "rtf_cpu_with_setup": t_final / cpu, "load_average": [load0, os.getloadavg()[0]],
             "nmpc_failures": int(np.sum(res.solve_success == 0)), "_x": res.x}
 
 
@@ -129,7 +130,8 @@ def benchmark_formation_speed(thesis_t_final: float = 10.0, repeats: int = 3, sw
         "thesis_30x_without_setup": {"real_time_factor": rtf3, "met": rtf3 >= TARGETS["thesis_rtf_without_setup"],
                                      "with_setup": out["thesis"]["engine"]["rtf_with_setup"]},
         "swarm_2x_with_setup": {"followers": swarm_followers, "t_final_s": swarm_t_final, "real_time_factor": rtf20,
-                                "met": rtf20 >= TARGETS["swarm_rtf_with_setup"]}}
+                                "met": rtf20 >= TARGETS["swarm_rtf_with_setup"],
+                                "per_cpu_second": out["swarm"]["engine"]["rtf_cpu_with_setup"]}}
     out["load_average_start"], out["load_average_end"] = load0, list(os.getloadavg())
     out["cpu_count"] = os.cpu_count()
     return out
@@ -156,7 +158,8 @@ def print_section(section: dict) -> None:
     for r in section["scaling"]:
         log.info(_row(f"scaling, {r['followers']} followers", r))
     for name, t in section["targets"].items():
-        log.info(f"  {'MET ' if t['met'] else 'not '} {name}: real-time factor {t['real_time_factor']:.1f}x")
+        cpu = f" ({t['per_cpu_second']:.1f} simulated s per CPU s)" if "per_cpu_second" in t else ""
+        log.info(f"  {'MET ' if t['met'] else 'not '} {name}: real-time factor {t['real_time_factor']:.1f}x{cpu}")
     log.info(f"  load average {section['load_average_start'][0]:.2f} -> {section['load_average_end'][0]:.2f} "
              f"on {section['cpu_count']} CPUs")
 

@@ -1,4 +1,5 @@
-"""C code generation for the small NMPC kernels, a private compile cache, and buffer-based calls.
+"""C code generation for the small NMPC kernels and a private compile cache (the buffer-based calls,
+:class:`~quadlib.core.casadi_buffer.BufferedCall`, live in :mod:`quadlib.core.casadi_buffer` and are re-exported).
 
 Code generation is used only for the small kernels (Riccati solve, merit function), whose code does not
 grow with N (the stages are mapped), never for the whole NLP (its straight-line code grows with N and gcc

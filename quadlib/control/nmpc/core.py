@@ -163,12 +163,13 @@ class _Build:
 class BuildCache:
     """The builds of :class:`NMPC` shared by identical NMPCs (``share=True``), by :func:`build_key`.
 
-    Keeps the ``maxsize`` most recently used builds (an evicted build lives on in the NMPCs that use it).
+    Keeps the ``maxsize`` most recently used builds (an evicted build lives on in the NMPCs that use it; a kept
+    build keeps its solvers alive, e.g. an isolated FATROP's child process, until it is evicted or cleared).
     ``builds`` / ``hits`` count look-ups that built / found a build.  A lock serialises look-ups and builds,
     so threads may create NMPCs concurrently (see the module docstring for solving them).
     """
 
-    def __init__(self, maxsize: int = 16) -> None:
+    def __init__(self, maxsize: int = 8) -> None:
         self.maxsize = maxsize
         self.builds = self.hits = 0
         self._entries: OrderedDict[tuple, _Build] = OrderedDict()
