@@ -164,6 +164,24 @@ def print_section(section: dict) -> None:
              f"on {section['cpu_count']} CPUs")
 
 
+def markdown_table(section: dict) -> str:
+    """The README's table of the section (engine and baseline per run, ratios), from the measured numbers."""
+    lines = ["| run | agents | real-time factor (loop / with setup) | setup [s] | per agent and period: all / NMPC solve "
+             "[ms] | baseline: real-time factor (loop / with setup), setup [s] | speed-up loop / setup / total | CPU share |",
+             "|---|---|---|---|---|---|---|---|"]
+    rows = [("thesis, 10 s" if section["mode"] == "full" else "thesis", section["thesis"]),
+            ("swarm, 60 s" if section["mode"] == "full" else "swarm", section["swarm"])]
+    rows += [(f"{r['followers']} followers, {r['engine']['t_final_s']:g} s", r) for r in section["scaling"]]
+    for name, r in rows:
+        e, b = r["engine"], r["baseline"]
+        lines.append(f"| {name} | {e['agents']} | {e['rtf_without_setup']:.1f}x / {e['rtf_with_setup']:.1f}x | "
+                     f"{e['setup_s']:.2f} | {e['per_agent_period_ms']:.2f} / {e['nmpc_solve_per_agent_period_ms']:.2f} | "
+                     f"{b['rtf_without_setup']:.1f}x / {b['rtf_with_setup']:.1f}x, {b['setup_s']:.2f} | "
+                     f"{r['speedup_loop']:.1f}x / {r['speedup_setup']:.1f}x / {r['speedup_total']:.1f}x | "
+                     f"{e['cpu_share']:.2f} |")
+    return "\n".join(lines)
+
+
 def run_section(results: dict, quick: bool) -> bool:
     """Measure the section into ``results['formation_speed']``; ``False`` (and the error) if it failed."""
     t0 = time.perf_counter()
@@ -189,5 +207,7 @@ def main(quick: bool = False, output: Path | None = None) -> int:
     ok = run_section(res, quick)
     write_json_atomic(res, path)
     print_section(res["formation_speed"])
+    if ok:
+        log.info("\n" + markdown_table(res["formation_speed"]))
     log.info(f"\nwrote {path}")
     return 0 if ok else 1
