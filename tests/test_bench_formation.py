@@ -44,6 +44,8 @@ def test_engine_and_baseline_ran_the_same_formation(written):
             assert run["rtf_with_setup"] == pytest.approx(run["t_final_s"] / run["total_s"])
             assert 0 < run["nmpc_solve_per_agent_period_ms"] < run["per_agent_period_ms"]
         assert r["speedup_total"] == pytest.approx(b["total_s"] / e["total_s"])
+    warm = s["thesis"]["engine_warm"]                                      # the same run with its builds cached
+    assert warm["agents"] == 3 and warm["rtf_cpu_with_setup"] == pytest.approx(warm["t_final_s"] / warm["cpu_s"])
     t = s["targets"]
     assert t["thesis_30x_without_setup"]["met"] == (t["thesis_30x_without_setup"]["real_time_factor"] >= 30.0)
     assert t["swarm_2x_with_setup"]["met"] == (t["swarm_2x_with_setup"]["real_time_factor"] >= 2.0)

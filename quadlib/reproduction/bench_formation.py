@@ -71,11 +71,14 @@ def swarm_scenario(n_followers: int, t_final: float, seed: int = 0, **overrides)
                    **overrides)
 
 
-def measure(scenario, baseline: bool) -> dict:
-    """One run of ``scenario`` as the engine runs today (``baseline=False``) or unshared and unbatched."""
+def measure(scenario, baseline: bool, cold: bool = True) -> dict:
+    """One run of ``scenario`` as the engine runs today (``baseline=False``) or unshared and unbatched; ``cold``
+    empties the NMPC build cache first (else the run finds the builds of the previous one, as a second
+    formation of a notebook does)."""
     from quadlib.simulation.formation import run_formation
 
-    BUILD_CACHE.clear()                                   # the setup builds what a new process would build
+    if cold:
+        BUILD_CACHE.clear()                               # the setup builds what a new process would build
     with ExitStack() as stack:
         if baseline:
             stack.enter_context(unshared())
@@ -95,15 +98,20 @@ def measure(scenario, baseline: bool) -> dict:
             "nmpc_failures": int(np.sum(res.solve_success == 0)), "_x": res.x}
 
 
-def _pair(scenario, repeats: int = 1) -> dict:
+def _pair(scenario, repeats: int = 1, warm: bool = False) -> dict:
     """The engine and its baseline on ``scenario`` (best of ``repeats`` runs each, by total time), the ratios,
-    and how far apart their trajectories are (they compute the same thing)."""
-    def best(baseline: bool) -> dict:
-        runs = [measure(scenario, baseline) for _ in range(repeats)]
+    and how far apart their trajectories are (they compute the same thing); with ``warm`` also the engine
+    run again with its builds cached (``engine_warm``: setup without building, CPU seconds of the loop)."""
+    def best(baseline: bool, cold: bool = True) -> dict:
+        runs = [measure(scenario, baseline, cold) for _ in range(repeats)]
         return min(runs, key=lambda r: r["total_s"])
     base, fast = best(True), best(False)
     diff = float(np.max(np.abs(fast.pop("_x") - base.pop("_x"))))
-    return {"engine": fast, "baseline": base, "max_state_difference": diff,
+    out = {}
+    if warm:
+        out["engine_warm"] = best(False, cold=False)
+        out["engine_warm"].pop("_x")
+    return {**out, "engine": fast, "baseline": base, "max_state_difference": diff,
             "speedup_loop": base["loop_s"] / fast["loop_s"], "speedup_setup": base["setup_s"] / fast["setup_s"],
             "speedup_total": base["total_s"] / fast["total_s"]}
 
@@ -121,14 +129,15 @@ def benchmark_formation_speed(thesis_t_final: float = 10.0, repeats: int = 3, sw
     thesis = FormationScenario.thesis(controller="nmpc", estimator=True, t_final=positive("thesis_t_final",
                                                                                          thesis_t_final), seed=seed)
     out = {"thesis": {"scenario": "FormationScenario.thesis(controller='nmpc', estimator=True), backend "
-                                  f"{thesis.nmpc.backend!r}, N = {thesis.nmpc.horizon}", **_pair(thesis, repeats)}}
+                                  f"{thesis.nmpc.backend!r}, N = {thesis.nmpc.horizon}", **_pair(thesis, repeats, warm=True)}}
     out["swarm"] = {"scenario": f"swarm_scenario({swarm_followers}) (EKF + NMPC followers in a V)",
                     **_pair(swarm_scenario(swarm_followers, swarm_t_final, seed))}
     out["scaling"] = [{"followers": n, **_pair(swarm_scenario(n, scaling_t_final, seed))} for n in scaling_followers]
     rtf3, rtf20 = out["thesis"]["engine"]["rtf_without_setup"], out["swarm"]["engine"]["rtf_with_setup"]
     out["targets"] = {
         "thesis_30x_without_setup": {"real_time_factor": rtf3, "met": rtf3 >= TARGETS["thesis_rtf_without_setup"],
-                                     "with_setup": out["thesis"]["engine"]["rtf_with_setup"]},
+                                     "with_setup": out["thesis"]["engine"]["rtf_with_setup"],
+                                     "per_cpu_second": out["thesis"]["engine_warm"]["rtf_cpu_with_setup"]},
         "swarm_2x_with_setup": {"followers": swarm_followers, "t_final_s": swarm_t_final, "real_time_factor": rtf20,
                                 "met": rtf20 >= TARGETS["swarm_rtf_with_setup"],
                                 "per_cpu_second": out["swarm"]["engine"]["rtf_cpu_with_setup"]}}
@@ -154,6 +163,9 @@ def print_section(section: dict) -> None:
     log.info(f"{'run':22s} {'n':>3s} {'RTF':>8s} {'RTF+set':>8s} {'setup':>7s} {'ms/a/T':>7s} {'solve':>7s} "
              f"{'cpu':>5s} | {'base':>7s} {'loop':>6s} {'setup':>7s} {'total':>6s}")
     log.info(_row("thesis (3 agents)", section["thesis"]))
+    w = section["thesis"]["engine_warm"]
+    log.info(f"  thesis again, builds cached: setup {w['setup_s']:.3f} s, {w['rtf_with_setup']:.1f}x real time, "
+             f"{w['rtf_cpu_with_setup']:.1f} simulated s per CPU s")
     log.info(_row("swarm", section["swarm"]))
     for r in section["scaling"]:
         log.info(_row(f"scaling, {r['followers']} followers", r))
