@@ -212,6 +212,7 @@ def _check_spd(name: str, P: np.ndarray, stage: str) -> np.ndarray:
     return P
 
 
+_MEASURED, _EYE, _COMPONENTS = np.array(MEASURED_STATES), np.eye(N_STATES), np.arange(N_MEAS)
 #: The event counters of a filter (see :class:`EKF`).
 COUNTERS = ("ekf_predictions", "ekf_updates", "ekf_partial_updates", "ekf_rejected_nan", "ekf_rejected_gate")
 
@@ -243,6 +244,7 @@ class EKFBatch:
         self.last_innovation = np.full((n, N_MEAS), np.nan)
         self.last_status = [""] * n
         self._kernels: dict[int, tuple] = {}
+        self._patterns: dict[bytes, tuple] = {}
 
     def _kernel(self, n: int) -> tuple:
         """The transition (4.69)/(4.70) of ``n`` filters as one mapped call on fixed buffers: (call, X (n, 12),
@@ -310,6 +312,9 @@ class EKFBatch:
         s = self.settings
         self.last_innovation[rows] = np.nan
         ok = np.isfinite(z)
+        if ok.all():                                    # the usual case: every component of every filter
+            self._fuse(rows, z, _COMPONENTS)
+            return [self.last_status[r] for r in rows]
         usable = ok.any(axis=1) & (ok.all(axis=1) | bool(s.partial_updates))
         self._count(rows[~usable], "rejected_nan")
         groups = {}                                     # filters with the same finite components, fused together
@@ -324,18 +329,19 @@ class EKFBatch:
         """(4.71)-(4.73) for the filters ``rows`` whose measurements ``z`` have the finite components ``comps``.
 
         H of (4.78) selects states, so H P H^T, P H^T and K H are taken by indexing (exactly the products)."""
-        s, meas = self.settings, np.asarray(MEASURED_STATES)[comps]
+        s = self.settings
+        meas, R, psi = self._pattern(comps)
         x, P = self.x[rows], self.P[rows]
-        R = s.R[np.ix_(comps, comps)]
         nu = z[:, comps] - x[:, meas]                                          # innovation of (4.72)
-        psi = np.flatnonzero(comps == Z_PSI)
-        nu[:, psi] = wrap_to_pi(nu[:, psi])                                    # heading innovation in (-pi, pi]
+        if psi.size:
+            nu[:, psi] = wrap_to_pi(nu[:, psi])                                # heading innovation in (-pi, pi]
         S = P[:, meas][:, :, meas] + R                                         # innovation covariance of (4.71)
         self.last_innovation[rows[:, None], comps] = nu
         gated = np.zeros(rows.size, dtype=bool)
         if s.innovation_gate_sigma is not None:
             gated = np.any(np.abs(nu) > s.innovation_gate_sigma * np.sqrt(np.diagonal(S, axis1=1, axis2=2)), axis=1)
-            self._count(rows[gated], "rejected_gate")
+            if gated.any():
+                self._count(rows[gated], "rejected_gate")
         go = ~gated
         if not go.any():
             return
@@ -343,7 +349,7 @@ class EKFBatch:
         PHt = P[:, :, meas]
         K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)    # (4.71): K = P H^T S^-1
         self.x[rows] = x + np.matmul(K, nu[:, :, None])[:, :, 0]              # (4.72)
-        IKH = np.broadcast_to(np.eye(N_STATES), P.shape).copy()
+        IKH = np.repeat(_EYE[None], rows.size, axis=0)
         IKH[:, :, meas] -= K                                                   # I - K H
         KRKt = np.matmul(np.matmul(K, R), K.transpose(0, 2, 1))
         self.P[rows] = _check_spd("P", np.matmul(np.matmul(IKH, P), IKH.transpose(0, 2, 1)) + KRKt,
@@ -354,6 +360,14 @@ class EKFBatch:
             self.counts["ekf_partial_updates"][rows] += 1
         for r in rows:
             self.last_status[r] = "partial" if partial else "fused"
+
+    def _pattern(self, comps: np.ndarray) -> tuple:
+        """(measured states, R_v of these components, position of psi among them) of a set of components."""
+        key = comps.tobytes()
+        if key not in self._patterns:
+            self._patterns[key] = (_MEASURED[comps], self.settings.R[np.ix_(comps, comps)],
+                                   np.flatnonzero(comps == Z_PSI))
+        return self._patterns[key]
 
     def _count(self, rows: np.ndarray, status: str) -> None:
         self.counts[f"ekf_{status}"][rows] += 1
