@@ -23,6 +23,10 @@ Per control period ``k`` (time ``t_k = k dt``), :meth:`Fleet.step`:
 4. predict (every agent): process noise, then the estimator predicts with the COMMAND ``u_k`` (it does not
    know about actuator faults).
 
+With one EKF per agent of one tuning (a formation with estimators) the fleet batches the filters: every agent
+measures first, one call fuses all measurements (step 1), and one call predicts for all (step 4); an agent's
+measurement depends on its own state and generator only, so the numbers are those of the order above.
+
 Random numbers: each agent draws its measurement and process noise from its own generator only; its wind gusts
 (and random faults) from child streams spawned from it, so the noise draws do not depend on them.
 """
