@@ -183,7 +183,8 @@ def markdown_table(section: dict) -> str:
              "|---|---|---|---|---|---|---|---|"]
     rows = [("thesis, 10 s" if section["mode"] == "full" else "thesis", section["thesis"]),
             ("swarm, 60 s" if section["mode"] == "full" else "swarm", section["swarm"])]
-    rows += [(f"{r['followers']} followers, {r['engine']['t_final_s']:g} s", r) for r in section["scaling"]]
+    rows += [(f"{r['followers']} follower{'s' if r['followers'] > 1 else ''}, {r['engine']['t_final_s']:g} s", r)
+             for r in section["scaling"]]
     for name, r in rows:
         e, b = r["engine"], r["baseline"]
         lines.append(f"| {name} | {e['agents']} | {e['rtf_without_setup']:.1f}x / {e['rtf_with_setup']:.1f}x | "
