@@ -1,4 +1,4 @@
-"""Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...] [-p NAME VALUE ...]``,
+"""Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...] [-p NAME VALUE ...] [--jobs N | --serial]``,
 ``python -m quadlib bench``, ``python -m quadlib study <name> [--quick] [--scheduler tcp://host:8786]
 [--output DIR]`` and ``python -m quadlib kernel`` (registers the notebooks' Jupyter kernel)."""
 from __future__ import annotations
@@ -23,14 +23,15 @@ def _reproduce(args) -> int:
     from quadlib.reproduction.publish import OutputBusyError
 
     logging.basicConfig(level=logging.WARNING, format="[reproduce] %(message)s", stream=sys.stderr)
-    for name in ("quadlib.reproduction.pipeline", "quadlib.reproduction.publish"):
+    for name in ("quadlib.reproduction.pipeline", "quadlib.reproduction.publish", "quadlib.reproduction.jobs"):
         logging.getLogger(name).setLevel(logging.INFO)
     # nbconvert warns on every report that the notebooks' figures carry no alternative text (it supplies one)
     logging.getLogger("traitlets").setLevel(logging.ERROR)
     extra = {name: parameter_value(value) for name, value in (args.parameter or [])}
     try:
         index = reproduce(quick=args.quick, only=args.only, output_root=args.output_root,
-                          reports_dir=args.reports_dir, extra_parameters=extra)
+                          reports_dir=args.reports_dir, extra_parameters=extra, workers=args.jobs,
+                          serial=args.serial)
     except (NotebookExecutionError, OutputBusyError, RuntimeError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -49,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="folder receiving figures/ and results/ (relative to the current directory)")
     rep.add_argument("--reports-dir", type=Path, default=None,
                      help="folder receiving executed notebooks and HTML (relative to the current directory)")
+    rep.add_argument("-j", "--jobs", "--workers", dest="jobs", type=int, default=None, metavar="N",
+                     help="notebooks run at once: worker processes of the Dask LocalCluster (default: the cores)")
+    rep.add_argument("--serial", action="store_true",
+                     help="one notebook after another in this process, no cluster (debugging)")
     rep.add_argument("-p", "--parameter", nargs=2, action="append", metavar=("NAME", "VALUE"),
                      help="a notebook parameter (as papermill's -p); a name the notebooks do not declare is an "
                           "error")

@@ -127,7 +127,7 @@ def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypa
     previous = tmp_path / "results" / "table_4_2_model.json"
     previous.write_text('{"old": true}\n')
 
-    def fail_on_second(name, params, reports_dir, timeout, progress_bar=False):
+    def fail_on_second(name, params, reports_dir, timeout, progress_bar=False, **kwargs):
         # the first notebook writes into the staging folder, the second one "crashes"
         if name == "01_quadrotor_model":
             (pipeline.Path(params["OUTPUT_ROOT"]) / "results" / "table_4_2_model.json").write_text('{"new": true}\n')
@@ -140,10 +140,11 @@ def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypa
     monkeypatch.setattr(pipeline, "execute_notebook", fail_on_second)
     with pytest.raises(pipeline.NotebookExecutionError):
         pipeline.reproduce(quick=True, only=["01", "02"], output_root=tmp_path, reports_dir=tmp_path / "reports",
-                           verbose=False)
+                           verbose=False, serial=True)
     assert previous.read_text() == '{"old": true}\n'
     # and a successful run moves the staged files into place
     monkeypatch.setattr(pipeline, "execute_notebook", fail_on_second)
-    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False)
+    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False,
+                       serial=True)
     assert previous.read_text() == '{"new": true}\n'
     assert not list((tmp_path / "reports").glob(".staging*"))

@@ -30,12 +30,12 @@ def fake_execute(write=None):
     """An ``execute_notebook`` stand-in: writes ``write(output_root)`` files and an empty executed notebook."""
     import nbformat
 
-    def execute(name, params, reports_dir, timeout, progress_bar=False):
+    def execute(name, params, reports_dir, timeout, progress_bar=False, notebooks_dir=None, report_name=None):
         root = Path(params["OUTPUT_ROOT"])
         for rel, text in (write(name) if write else {}).items():
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             (root / rel).write_text(text)
-        target = Path(reports_dir) / f"{name}.ipynb"
+        target = Path(reports_dir) / f"{report_name or name}.ipynb"
         target.parent.mkdir(parents=True, exist_ok=True)
         nb = nbformat.v4.new_notebook()
         nb.cells = [nbformat.v4.new_code_cell("print(1)", outputs=[nbformat.v4.new_output(
@@ -49,7 +49,7 @@ def test_relative_output_root_is_relative_to_the_callers_folder(tmp_path, monkey
     from quadlib.cli import main
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(pipeline, "execute_notebook", fake_execute(lambda name: {"results/r.json": "{}\n"}))
-    assert main(["reproduce", "--quick", "--only", "01", "--output-root", "out"]) == 0
+    assert main(["reproduce", "--quick", "--only", "01", "--output-root", "out", "--serial"]) == 0
     assert (tmp_path / "out" / "results" / "r.json").is_file()
     assert (tmp_path / "out" / "reports" / "index.html").is_file()
     # and the notebooks' setup resolves a relative OUTPUT_ROOT from where it runs, never from notebooks/
@@ -62,7 +62,7 @@ def test_relative_output_root_is_relative_to_the_callers_folder(tmp_path, monkey
 
 def test_executed_notebook_shows_final_paths_not_staging(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "execute_notebook", fake_execute())
-    index = pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False)
+    index = pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False, serial=True)
     executed = (index.parent / f"{NOTEBOOKS[0].name}.ipynb").read_text()
     assert f"saved {tmp_path / 'figures' / 'x.png'}" in executed and publish.STAGING_PREFIX not in executed
     assert publish.STAGING_PREFIX not in (index.parent / f"{NOTEBOOKS[0].name}.html").read_text()
@@ -72,9 +72,9 @@ def test_a_second_run_on_the_same_output_root_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "execute_notebook", fake_execute(lambda name: {"results/r.json": "{}\n"}))
     with publish.exclusive(tmp_path):  # another run holds the output root
         with pytest.raises(publish.OutputBusyError, match=f"another `quadlib reproduce` is writing to {tmp_path}"):
-            pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False)
+            pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False, serial=True)
     assert not (tmp_path / "results").exists()
-    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False)  # free again
+    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False, serial=True)  # free again
     assert (tmp_path / "results" / "r.json").is_file()
 
 
@@ -89,17 +89,17 @@ def test_a_killed_run_releases_its_lock_and_publishes_nothing(tmp_path):
         import time
         from pathlib import Path
         import quadlib.reproduction.pipeline as pipeline
-        def execute(name, params, reports_dir, timeout, progress_bar=False):
+        def execute(name, params, reports_dir, timeout, progress_bar=False, **kwargs):
             (Path(params["OUTPUT_ROOT"]) / "results" / "partial.json").write_text("{{}}")
             print("written", flush=True)
             time.sleep(120)
         pipeline.execute_notebook = execute
-        pipeline.reproduce(quick=True, only=["01"], output_root={str(tmp_path)!r}, verbose=False)
+        pipeline.reproduce(quick=True, only=["01"], output_root={str(tmp_path)!r}, verbose=False, serial=True)
     """
     proc = subprocess.Popen([sys.executable, "-c", _script(body)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "written"
-        staged = list((tmp_path / "reports").glob(publish.STAGING_PREFIX + "*/results/partial.json"))
+        staged = list((tmp_path / "reports").glob(publish.STAGING_PREFIX + f"*/{publish.JOBS_FOLDER}/*/results/partial.json"))
         assert len(staged) == 1
         with pytest.raises(publish.OutputBusyError):
             with publish.exclusive(tmp_path):
@@ -136,7 +136,7 @@ def test_unwritable_figures_folder_is_named_and_nothing_is_left_behind(tmp_path,
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "old.json").write_text("{}")
     with pytest.raises(ValueError, match=f"the figures folder {tmp_path / 'figures'} is not writable"):
-        pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False)
+        pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False, serial=True)
     assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["old.json"]
     assert not list((tmp_path / "reports").glob(publish.STAGING_PREFIX + "*"))
 
@@ -181,7 +181,7 @@ def test_read_only_output_folder_for_a_normal_user(world_traversable_tmp, folder
             if as_nobody:
                 os.setgid(65534)
                 os.setuid(65534)
-            pipeline.reproduce(quick=True, only=["01"], output_root=root, verbose=False)
+            pipeline.reproduce(quick=True, only=["01"], output_root=root, verbose=False, serial=True)
         except BaseException as exc:  # noqa: BLE001 (reported to the parent)
             message = f"{type(exc).__name__}: {exc}"
         finally:
@@ -210,18 +210,18 @@ def test_a_failing_publication_names_the_real_folder_and_the_next_run_completes_
 
     monkeypatch.setattr(publish.os, "replace", refuse_figures)
     with pytest.raises(OSError, match=f"cannot write {tmp_path / 'figures'}"):
-        pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False)
+        pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False, serial=True)
     monkeypatch.setattr(publish.os, "replace", real_replace)
     monkeypatch.setattr(pipeline, "execute_notebook", fake_execute())
-    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False)
+    pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, verbose=False, serial=True)
     assert (tmp_path / "figures" / "f.png").read_text() == "png"
 
 
 def test_index_lists_every_notebook_also_after_only(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "execute_notebook",
                         fake_execute(lambda name: {f"figures/fig_{name[:2]}.png": "x", f"results/{name}.json": "{}"}))
-    pipeline.reproduce(quick=True, output_root=tmp_path, verbose=False)
-    index = pipeline.reproduce(quick=True, only=["06"], output_root=tmp_path, verbose=False)
+    pipeline.reproduce(quick=True, output_root=tmp_path, verbose=False, serial=True)
+    index = pipeline.reproduce(quick=True, only=["06"], output_root=tmp_path, verbose=False, serial=True)
     text = index.read_text()
     for spec in NOTEBOOKS:
         assert f'href="{spec.name}.html"' in text and spec.summary.split(":")[0][:30] in text
@@ -234,7 +234,7 @@ def test_every_parameter_is_checked_before_anything_runs(tmp_path, monkeypatch):
     ran = []
     monkeypatch.setattr(pipeline, "execute_notebook", lambda *a, **k: ran.append(a))
     with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['QUIKC'\]"):
-        pipeline.reproduce(quick=True, output_root=tmp_path, extra_parameters={"QUIKC": 1}, verbose=False)
+        pipeline.reproduce(quick=True, output_root=tmp_path, extra_parameters={"QUIKC": 1}, verbose=False, serial=True)
     assert ran == []
 
 

@@ -6,9 +6,15 @@ figures go to ``figures/``, the tables to ``results/``, executed notebooks and t
 ``reports/quick/`` so that a smoke run never overwrites the committed full-mode figures and tables.
 Relative folders are taken relative to the caller's working directory.
 
+The notebooks run as jobs, one per (notebook, profile), in parallel on one Dask ``LocalCluster``
+(:mod:`quadlib.reproduction.jobs`; ``serial=True`` runs them one after another in this process): a job starts
+once the notebooks it reads from (``NotebookSpec.after``) have finished.
+
 Results are never half-written (:mod:`quadlib.reproduction.publish`): one run at a time per output folder,
-the notebooks write into a private staging copy of ``figures/`` and ``results/``, and only when every notebook
-has succeeded are the staged files moved into place.  The executed notebooks and reports show the final paths.
+every job writes into its own private staging copy of ``figures/`` and ``results/`` (so each notebook's
+written files are known exactly, whatever runs beside it), its files are merged into the run's staging when it
+succeeds, and only when every job has succeeded are the staged files moved into place.  A failed job cancels
+the others and nothing is published.  The executed notebooks and reports show the final paths.
 Kernels are the venv's ``quadlib`` kernel (:mod:`quadlib.reproduction.kernel`); the HTML is made by
 :mod:`quadlib.reproduction.offline_html`, the index by :mod:`quadlib.reproduction.index_page`.
 """
@@ -20,9 +26,11 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Sequence
 
 from quadlib.core.paths import NOTEBOOKS_DIR, REPO_ROOT, REPORTS_DIR
-from quadlib.reproduction import index_page, publish
+from quadlib.core.validate import positive_int
+from quadlib.reproduction import index_page, jobs, publish
 from quadlib.reproduction.kernel import KERNEL_NAME, ensure_kernel, pipeline_kernel_manager
 from quadlib.reproduction.offline_html import to_html
 
@@ -31,12 +39,30 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class NotebookSpec:
-    """A numbered notebook, its one-line summary, and the figures/tables it must produce."""
+    """A numbered notebook, its one-line summary, and the figures/tables it must produce.
+
+    ``profiles``: the profiles it runs under (one job each; a notebook listing any besides
+    ``"as_written"`` gets papermill's ``PROFILE`` and must declare it); ``after``: the notebooks whose
+    ``results/`` it reads (it starts once they have finished); ``cluster_parameter``: the parameter that
+    receives the pipeline's Dask scheduler address, for a notebook sending its own tasks to the cluster.
+    """
 
     name: str
     summary: str
     figures: tuple[str, ...] = ()
     results: tuple[str, ...] = ()
+    profiles: tuple[str, ...] = (jobs.DEFAULT_PROFILE,)
+    after: tuple[str, ...] = ()
+    cluster_parameter: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.profiles or len(set(self.profiles)) != len(self.profiles) or not all(
+                isinstance(p, str) and p.isidentifier() for p in self.profiles):
+            raise ValueError(f"NotebookSpec {self.name!r}: profiles must be distinct names such as "
+                             f"('as_written', 'as_run'), got {self.profiles!r}")
+        if isinstance(self.after, str):
+            raise ValueError(f"NotebookSpec {self.name!r}: after must be a tuple of notebook names, "
+                             f"got the text {self.after!r}")
 
 
 def _figs(*numbers: str) -> tuple[str, ...]:
@@ -57,20 +83,25 @@ NOTEBOOKS = (
                  _figs("4.10", "4.11", "4.12", "4.13", "4.14", "4.19", "4.20", "4.21", "4.22", "4.23",
                        "nb04_pd_estimation", "nb04_nmpc_estimation", "nb04_faults"),
                  ("table_4_5_full_state.json", "table_4_5_full_state.md", "table_4_6_ekf.json",
-                  "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json")),
+                  "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json"),
+                 # Table 4.3's gains (02) and the NMPC closed loop 03 caches (results/cache/nmpc_full_state.npz)
+                 after=("02_ga_pd", "03_nmpc")),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "
                                  "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4.",
                  _figs(*[f"5.{n}" for n in range(4, 27)], "nb05_formation_top_view"),
                  ("table_5_1_follower_pd.json", "table_5_1_follower_pd.md", "table_5_3_follower_full_state.json",
                   "table_5_3_follower_full_state.md", "table_5_4_follower_ekf.json", "table_5_4_follower_ekf.md",
                   "prediction_ablation.json", "prediction_ablation.md", "formation_summary.json",
-                  "chapter_5_scenario.json", "table_5_2_follower_nmpc.json")),
+                  "chapter_5_scenario.json", "table_5_2_follower_nmpc.json"),
+                 after=("02_ga_pd",)),                       # the leader's gains, results/table_4_3_leader_pd.json
     NotebookSpec("07_robustness", "Monte Carlo robustness study on Dask: wind, plant mismatch, sensor quality, "
                                   "link loss; where PD and NMPC break; the thesis's claims under disturbance.",
-                 _figs("nb07_success_rate", "nb07_formation_error"), ("robustness.json", "robustness.md")),
+                 _figs("nb07_success_rate", "nb07_formation_error"), ("robustness.json", "robustness.md"),
+                 cluster_parameter="SCHEDULER"),              # its study runs on the pipeline's cluster
     NotebookSpec("06_reproduction_report", "Every thesis table cell and claim beside ours, both profiles, with "
                                            "PASS/FAIL.",
-                 (), ("reproduction.md", "reproduction.json", "figures_index.json", "profiles.md")),
+                 (), ("reproduction.md", "reproduction.json", "figures_index.json", "profiles.md"),
+                 after=("01_quadrotor_model", "02_ga_pd", "03_nmpc", "04_ekf", "05_formation", "07_robustness")),
 )
 #: Seconds a single cell may run before the execution fails (a hung cell must not hang CI).
 CELL_TIMEOUT_FULL = 3600
@@ -83,14 +114,18 @@ class NotebookExecutionError(RuntimeError):
     """A notebook cell failed; the message names the notebook and the cell."""
 
 
-def available_notebooks() -> list[NotebookSpec]:
-    """The numbered notebooks that exist in ``notebooks/``, in order."""
-    return [nb for nb in NOTEBOOKS if (NOTEBOOKS_DIR / f"{nb.name}.ipynb").exists()]
+def available_notebooks(notebooks_dir: Path | str | None = None,
+                        specs: Sequence[NotebookSpec] | None = None) -> list[NotebookSpec]:
+    """The notebooks of ``specs`` (default :data:`NOTEBOOKS`) that exist in ``notebooks_dir`` (default
+    ``notebooks/``), in order."""
+    folder = Path(notebooks_dir) if notebooks_dir is not None else NOTEBOOKS_DIR
+    return [nb for nb in (NOTEBOOKS if specs is None else specs) if (folder / f"{nb.name}.ipynb").exists()]
 
 
-def select_notebooks(only: list[str] | None) -> list[NotebookSpec]:
+def select_notebooks(only: list[str] | None, notebooks_dir: Path | str | None = None,
+                     specs: Sequence[NotebookSpec] | None = None) -> list[NotebookSpec]:
     """The notebooks named in ``only`` (names or two-digit prefixes), or all; ``ValueError`` for an unknown one."""
-    specs = available_notebooks()
+    specs = available_notebooks(notebooks_dir, specs)
     if not only:
         return specs
     known = {nb.name: nb for nb in specs}
@@ -100,15 +135,14 @@ def select_notebooks(only: list[str] | None) -> list[NotebookSpec]:
         nb = known.get(key) or by_prefix.get(key)
         if nb is None:
             raise ValueError(f"unknown notebook {key!r}; available: {sorted(known)} (or their numbers 01, 02, ...)")
-        chosen.append(nb)
+        if nb not in chosen:
+            chosen.append(nb)
     return chosen
 
 
 def check_parameters(notebook: Path, parameters: dict) -> None:
     """Raise ``ValueError`` if ``parameters`` names anything the notebook's parameters cell does not declare."""
-    import papermill
-
-    declared = set(papermill.inspect_notebook(str(notebook)))
+    declared = _declared(notebook)
     unknown = sorted(set(parameters) - declared)
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown} for notebook {notebook.name}; "
@@ -153,15 +187,18 @@ def run_notebook(source: Path, target: Path, parameters: dict, timeout: int, log
     return target
 
 
-def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: int,
-                     progress_bar: bool = False) -> Path:
-    """Execute ``notebooks/<name>.ipynb`` (parameters checked first) into ``reports_dir/<name>.ipynb``."""
-    source = NOTEBOOKS_DIR / f"{name}.ipynb"
+def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: int, progress_bar: bool = False,
+                     notebooks_dir: Path | str | None = None, report_name: str | None = None) -> Path:
+    """Execute ``<notebooks_dir>/<name>.ipynb`` (parameters checked first) into
+    ``reports_dir/<report_name>.ipynb`` (default ``report_name``: ``name``)."""
+    source = (Path(notebooks_dir) if notebooks_dir is not None else NOTEBOOKS_DIR) / f"{name}.ipynb"
     if not source.exists():
-        raise ValueError(f"no notebook named {name!r}; available: {[nb.name for nb in available_notebooks()]}")
+        raise ValueError(f"no notebook named {name!r} in {source.parent}; available: "
+                         f"{[nb.name for nb in available_notebooks(source.parent)]}")
     check_parameters(source, parameters)
-    return run_notebook(source, Path(reports_dir) / f"{name}.ipynb", parameters, timeout,
-                        kernel_log(reports_dir, name), progress_bar=progress_bar)
+    report_name = report_name or name
+    return run_notebook(source, Path(reports_dir) / f"{report_name}.ipynb", parameters, timeout,
+                        kernel_log(reports_dir, report_name), progress_bar=progress_bar)
 
 
 def show_final_paths(executed: Path, staging: Path, output_root: Path) -> None:
@@ -198,51 +235,152 @@ def resolve_folders(quick: bool, output_root: Path | str | None, reports_dir: Pa
     return output_root, Path(reports_dir).expanduser().resolve()
 
 
+def job_parameters(job: jobs.Job, base: dict, staging: Path, scheduler: str | None) -> dict:
+    """Papermill parameters of ``job``: ``base``, its staging folder as OUTPUT_ROOT, PROFILE where the notebook
+    lists profiles, the scheduler's address in the notebook's cluster parameter (a cluster run only)."""
+    params = dict(base, OUTPUT_ROOT=str(staging))
+    if job.pass_profile:
+        params["PROFILE"] = job.profile
+    if job.cluster_parameter is not None and scheduler is not None:
+        params[job.cluster_parameter] = scheduler
+    return params
+
+
+def run_job(job: jobs.Job, staging: Path, base: dict, output_root: Path, reports_dir: Path, timeout: int,
+            notebooks_dir: Path, progress_bar: bool = False, scheduler: str | None = None) -> dict:
+    """One job, on a Dask worker (or in this process for a serial run): execute the notebook into its own
+    staging folder ``staging``, convert it to HTML, and return what it wrote (relative paths) and how long it
+    took [s].  A notebook that uses the cluster gives its worker slot back first (module docstring of
+    :mod:`quadlib.reproduction.jobs`)."""
+    jobs.announce_start(job)
+    if job.cluster_parameter is not None and scheduler is not None:
+        from distributed import secede
+
+        secede()
+    t0 = time.perf_counter()
+    before = publish.snapshot(staging)
+    executed = execute_notebook(job.notebook, job_parameters(job, base, staging, scheduler), reports_dir, timeout,
+                                progress_bar=progress_bar, notebooks_dir=notebooks_dir, report_name=job.key)
+    written = publish.written_between(before, publish.snapshot(staging))
+    show_final_paths(executed, staging, output_root)
+    to_html(executed)
+    return {"written": written, "seconds": time.perf_counter() - t0,
+            "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+
+
+@dataclass(frozen=True)
+class ReportEntry:
+    """One executed notebook in the index: a notebook under one profile (``name`` is the job's key)."""
+
+    name: str
+    summary: str
+    figures: tuple[str, ...]
+
+
+def report_entries(specs: Sequence[NotebookSpec]) -> list[ReportEntry]:
+    """Every (notebook, profile) report the index lists, in notebook order."""
+    out = []
+    for spec in specs:
+        for profile in spec.profiles:
+            job = jobs.Job(spec.name, profile)
+            if profile == jobs.DEFAULT_PROFILE:
+                out.append(ReportEntry(job.key, spec.summary, spec.figures))
+            else:
+                out.append(ReportEntry(job.key, f"{spec.summary} Profile {profile}.",
+                                       tuple(f"{profile}/{f}" for f in spec.figures)))
+    return out
+
+
 def reproduce(quick: bool = False, only: list[str] | None = None, output_root: Path | str | None = None,
               reports_dir: Path | str | None = None, extra_parameters: dict | None = None,
-              verbose: bool = True) -> Path:
+              verbose: bool = True, workers: int | None = None, serial: bool = False,
+              notebooks_dir: Path | str | None = None, notebooks: Sequence[NotebookSpec] | None = None) -> Path:
     """Execute the notebooks (all, or those in ``only``), write HTML reports and the index; return the index.
 
-    Progress goes to this module's logger (one line per notebook); ``verbose`` adds papermill's per-cell
-    progress bar when standard error is a terminal.
+    ``workers``: LocalCluster worker processes, i.e. notebooks at once (default: the usable cores);
+    ``serial``: one notebook after another in this process, no cluster (debugging).  ``notebooks_dir`` and
+    ``notebooks`` (the specs) default to ``notebooks/`` and :data:`NOTEBOOKS`.  Progress goes to this module's
+    logger (a line per job start and end, the dashboard address); ``verbose`` adds papermill's per-cell
+    progress bar when standard error is a terminal and the run is serial.
     """
+    if workers is not None:
+        workers = positive_int("workers", workers)
+    notebooks_dir = Path(notebooks_dir).expanduser().resolve() if notebooks_dir is not None else NOTEBOOKS_DIR
+    specs = NOTEBOOKS if notebooks is None else tuple(notebooks)
     output_root, reports_dir = resolve_folders(quick, output_root, reports_dir)
-    specs = select_notebooks(only)
-    params = {"QUICK": quick, "OUTPUT_ROOT": "<staging>"}
-    params.update(extra_parameters or {})
-    for nb in specs:  # every notebook's parameters are checked before the first one runs
-        check_parameters(NOTEBOOKS_DIR / f"{nb.name}.ipynb", params)
+    plan = jobs.plan_jobs(specs, select_notebooks(only, notebooks_dir, specs))
+    base = {"QUICK": quick, "OUTPUT_ROOT": "<staging>"}
+    base.update(extra_parameters or {})
+    for job in plan:  # every job's parameters are checked before the first one runs
+        source = notebooks_dir / f"{job.notebook}.ipynb"
+        if job.pass_profile and "PROFILE" not in _declared(source):
+            raise ValueError(f"notebook {job.notebook} lists the profiles {_spec(specs, job.notebook).profiles} "
+                             f"but its parameters cell declares no PROFILE; add PROFILE = \"as_written\" to it")
+        check_parameters(source, job_parameters(job, base, Path("<staging>"), "tcp://<scheduler>"))
     ensure_kernel()
     timeout = CELL_TIMEOUT_QUICK if quick else CELL_TIMEOUT_FULL
-    progress_bar = verbose and sys.stderr.isatty()
+    progress_bar = serial and verbose and sys.stderr.isatty()
+    mode = "quick" if quick else "full"
     with publish.exclusive(output_root, reports_dir):
         for folder in publish.OUTPUT_FOLDERS:
             publish.check_writable(output_root / folder, f"the {folder} folder")
         publish.check_writable(reports_dir, "the reports folder")
         staging = publish.start_staging(output_root, reports_dir)
-        params["OUTPUT_ROOT"] = str(staging)
-        entries = {}
+        entries, writers = {}, {}
+
+        def prepare(job: jobs.Job) -> tuple:
+            job_staging = publish.start_job_staging(staging, job.key)
+            return (job_staging, base, output_root, reports_dir, timeout, notebooks_dir, progress_bar)
+
+        def finish(job: jobs.Job, outcome: dict) -> None:
+            written = outcome["written"]
+            for rel in written:
+                other = writers.get(rel)
+                if other is not None and other not in _ancestors(plan, job):
+                    raise RuntimeError(f"notebooks {other} and {job.key} both wrote {rel} in one run; give each "
+                                       f"its own file (a profile writes under results/<profile>/)")
+                writers[rel] = job.key
+            publish.merge_job_staging(staging, job.key, written)
+            figures = [p for p in written if p.startswith("figures/")]
+            results = [p for p in written if p.startswith("results/")]
+            entries[job.key] = {"figures": figures, "results": results, "seconds": round(outcome["seconds"], 1),
+                                "quick": quick, "profile": job.profile, "finished": outcome["finished"]}
+            logger.info("%s: done in %.1f s (%s mode; wrote %d figure file(s), %d results file(s))", job.key,
+                        outcome["seconds"], mode, len(figures), len(results))
+
+        t0 = time.perf_counter()
         try:
-            for i, nb in enumerate(specs, start=1):
-                logger.info("%d/%d %s: running (%s mode)", i, len(specs), nb.name, "quick" if quick else "full")
-                t0 = time.perf_counter()
-                before = publish.snapshot(staging)
-                executed = execute_notebook(nb.name, params, reports_dir, timeout, progress_bar=progress_bar)
-                written = publish.written_between(before, publish.snapshot(staging))
-                show_final_paths(executed, staging, output_root)
-                to_html(executed)
-                seconds = time.perf_counter() - t0
-                figures = [p for p in written if p.startswith("figures/")]
-                results = [p for p in written if p.startswith("results/")]
-                entries[nb.name] = {"figures": figures, "results": results, "seconds": round(seconds, 1),
-                                    "quick": quick,
-                                    "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
-                logger.info("%d/%d %s: done in %.1f s (wrote %d figure file(s), %d results file(s))", i, len(specs),
-                            nb.name, seconds, len(figures), len(results))
+            jobs.execute_jobs(plan, prepare, finish, run_job, workers=workers, serial=serial)
             publish.publish(staging, output_root)
         finally:
             publish.discard_staging(staging)
+        total = sum(e["seconds"] for e in entries.values())
+        logger.info("all %d job(s) in %.1f s of wall time (%.1f s summed over the jobs)", len(plan),
+                    time.perf_counter() - t0, total)
         index_page.record_runs(reports_dir, entries)
-        index = index_page.write_index(reports_dir, output_root, available_notebooks())
+        index = index_page.write_index(reports_dir, output_root,
+                                       report_entries(available_notebooks(notebooks_dir, specs)))
         publish.make_world_readable(reports_dir)
     return index
+
+
+def _declared(notebook: Path) -> set[str]:
+    import papermill
+
+    return set(papermill.inspect_notebook(str(notebook)))
+
+
+def _spec(specs: Sequence[NotebookSpec], name: str) -> NotebookSpec:
+    return next(s for s in specs if s.name == name)
+
+
+def _ancestors(plan: list[jobs.Job], job: jobs.Job) -> set[str]:
+    """Keys of every job ``job`` waits for, directly or not."""
+    by_key = {j.key: j for j in plan}
+    out, stack = set(), list(job.after)
+    while stack:
+        key = stack.pop()
+        if key not in out:
+            out.add(key)
+            stack.extend(by_key[key].after)
+    return out

@@ -6,6 +6,9 @@
 * Before anything runs, :func:`check_writable` proves every real destination folder can take a new file;
   a read-only ``figures/`` is reported by its own path, not by a staging path.
 * The notebooks write into a private staging copy (:func:`start_staging`, ``<reports>/.staging-XXXX``).
+  Each job (a notebook under a profile) works in its own copy of it (:func:`start_job_staging`), so that what
+  a job wrote is exactly what changed in its copy, whatever ran beside it; a finished job's files are moved
+  into the run's staging (:func:`merge_job_staging`).
   :func:`publish` moves the staged files into place (one atomic rename per file) only when every notebook
   succeeded.  It first marks the staging folder as publishing: a run killed half way through publishing is
   completed by the next run (roll forward); any other leftover staging folder is deleted by the next run.
@@ -31,6 +34,8 @@ logger = logging.getLogger(__name__)
 OUTPUT_FOLDERS = ("figures", "results")
 STAGING_PREFIX = ".staging-"
 _PUBLISHING_MARKER = "PUBLISHING"
+#: Folder of the run's staging holding one private staging folder per job.
+JOBS_FOLDER = ".jobs"
 
 
 class OutputBusyError(RuntimeError):
@@ -120,6 +125,28 @@ def start_staging(output_root: Path, reports_dir: Path) -> Path:
         else:
             (staging / folder).mkdir(parents=True)
     return staging
+
+
+def start_job_staging(staging: Path, key: str) -> Path:
+    """A private copy of the run's staged figures/ and results/ for the job ``key`` (what the jobs it waits
+    for have merged so far included), under ``staging/.jobs/<key>``."""
+    job = staging / JOBS_FOLDER / key
+    if job.exists():
+        raise ValueError(f"job {key!r} already has a staging folder {job}: job keys must be unique in a run")
+    for folder in OUTPUT_FOLDERS:
+        shutil.copytree(staging / folder, job / folder, symlinks=True)
+    return job
+
+
+def merge_job_staging(staging: Path, key: str, written: list[str]) -> None:
+    """Move the files the job ``key`` wrote (paths relative to its staging folder) into the run's staging,
+    then delete the job's folder."""
+    job = staging / JOBS_FOLDER / key
+    for rel in written:
+        dst = staging / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(job / rel, dst)
+    shutil.rmtree(job)
 
 
 def discard_staging(staging: Path) -> None:

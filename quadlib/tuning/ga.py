@@ -210,9 +210,43 @@ class GAResult:
     best_by_evaluation: list = field(default_factory=list, repr=False)
 
 
+class SampledReference:
+    """``reference`` whose states at each scalar sample time are computed once and then reused.
+
+    Every generation of a tuning simulates the same sample grid, and the reference does not depend on the
+    gains: the PD's call ``states(t)`` at a scalar ``t`` [s] is memoised (the stored array is exactly what
+    ``reference.states(t)`` returned, read-only), so the closed loops are bit for bit those without the cache.
+    Arrays of times and every other attribute go to ``reference`` itself.
+    """
+
+    def __init__(self, reference) -> None:
+        if not callable(getattr(reference, "states", None)):
+            raise ValueError(f"reference must have a states(t) method (e.g. a Helix), got {reference!r}")
+        self.reference = reference
+        self._states: dict[float, np.ndarray] = {}
+
+    def states(self, t) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        if t.ndim:
+            return self.reference.states(t)
+        key = float(t)
+        states = self._states.get(key)
+        if states is None:
+            states = self.reference.states(t)
+            states.setflags(write=False)
+            self._states[key] = states
+        return states
+
+    def __getattr__(self, name: str):
+        return getattr(self.reference, name)
+
+
 def tune_pd(reference, x0, config: GAConfig = GAConfig(), params: QuadParams = QuadParams(),
             limits: InputLimits = InputLimits(), progress: bool = True) -> GAResult:
-    """Run the GA of section 4.2.3 and return the best gains (deterministic for a given ``config.seed``)."""
+    """Run the GA of section 4.2.3 and return the best gains (deterministic for a given ``config.seed``).
+
+    The reference is sampled once for the whole search (:class:`SampledReference`)."""
+    reference = SampledReference(reference)
     search = run_ga(lambda X: total_cost(X, reference, x0, config, params, limits),
                     config.lower, config.upper, config.generations, config.population, config.seed, progress,
                     search=config.search)
