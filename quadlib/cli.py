@@ -25,6 +25,7 @@ def _reproduce(args) -> int:
     logging.basicConfig(level=logging.WARNING, format="[reproduce] %(message)s", stream=sys.stderr)
     for name in ("quadlib.reproduction.pipeline", "quadlib.reproduction.publish", "quadlib.reproduction.jobs"):
         logging.getLogger(name).setLevel(logging.INFO)
+    logging.getLogger("distributed").setLevel(logging.WARNING)   # the in-process scheduler's INFO chatter
     # nbconvert warns on every report that the notebooks' figures carry no alternative text (it supplies one)
     logging.getLogger("traitlets").setLevel(logging.ERROR)
     extra = {name: parameter_value(value) for name, value in (args.parameter or [])}

@@ -10,7 +10,8 @@ outcomes are handed to ``finish(job, outcome)`` one at a time in the calling thr
 cancels everything still queued or running (the cluster's worker processes are shut down with it, and each
 notebook's kernel exits with its worker) before the error is raised.  The cluster is
 :func:`quadlib.simulation.studies.engine.dask_client`'s LocalCluster, the same engine as the studies: one
-single-threaded worker process per core, so at most ``workers`` notebooks run at once.  A notebook that sends
+single-threaded worker process per core; at most ``workers`` notebooks are submitted at once, those the most
+others wait for first (:attr:`Job.priority`).  A notebook that sends
 its own work to the cluster (``NotebookSpec.cluster_parameter``, e.g. notebook 07's study) receives the
 scheduler's address and gives its worker slot back while it waits (``distributed.secede``), so its tasks and
 the other notebooks share the same cores and the run cannot deadlock even on one worker.
@@ -148,6 +149,9 @@ def execute_jobs(jobs: list[Job], prepare: Callable[[Job], tuple], finish: Calla
         try:
             while len(done) < len(jobs):
                 for job in sorted(_ready(jobs, done, started), key=lambda j: -j.priority):
+                    busy = sum(j.cluster_parameter is None for j in running.values())
+                    if job.cluster_parameter is None and busy >= n:
+                        continue                      # at most one notebook per worker, the highest priority first
                     args = prepare(job)
                     started.add(job.key)
                     running[client.submit(task, job, *args, scheduler=address, key=f"notebook-{job.key}",
