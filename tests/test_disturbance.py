@@ -217,7 +217,7 @@ def test_sweeps_vary_one_factor_at_a_time_and_are_validated():
         StudyDefinition("s", "formation", {"wind_speed_mps": (1.0,)}, design="sample", n_samples=2,
                         sweeps={"mass_scale": (0.8,)})
     full = get_study("robustness")
-    assert set(full.sweeps) == set(ROBUSTNESS_SWEEPS) and 100 < len(full.runs()) < 200
+    assert set(full.sweeps) == set(ROBUSTNESS_SWEEPS) and 50 < len(full.runs()) < 200
     # link loss only reaches NMPC followers in 'prediction' mode; sensors only matter with the EKF
     for r in full.runs():
         if r.factors["link_loss_probability"] > 0:

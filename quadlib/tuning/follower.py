@@ -18,12 +18,57 @@ from quadlib.formation.follower_pd import FOLLOWER_GAIN_NAMES, FollowerPD, Follo
 from quadlib.formation.geometry import FormationGeometry
 from quadlib.formation.references import pd_follower_reference
 from quadlib.simulation.closed_loop import run_closed_loop
-from quadlib.tuning.ga import COST_TERMS, DIVERGED_COST, GAConfig, GAResult, ise_isc_terms, run_ga, validate_ga_settings
-from quadlib.vehicle.model import SingularityError, plant_step, plant_substeps
+from quadlib.tuning.ga import (COST_TERMS, BatchLoop, GAConfig, GAResult, batch_costs, ise_isc_terms, run_ga,
+                               validate_ga_settings)
+from quadlib.vehicle.model import plant_step, plant_substeps
 from quadlib.vehicle.params import InputLimits, QuadParams
 from quadlib.vehicle.reference import chapter5_leader_reference
 
 # --- batched follower simulation against a recorded leader trajectory ----------------------------------
+
+#: The follower PD's signals the cost (5.43)-(5.48) integrates, in the order of ``quadlib.tuning.ga.COST_TERMS``.
+FOLLOWER_COST_SIGNALS = ("e_vx", "e_vy", "e_z", "e_phi", "e_theta", "e_psidot")
+
+
+class FollowerLoop(BatchLoop):
+    """B PD followers, all in the same formation slot, behind ONE recorded leader trajectory (a
+    :class:`quadlib.tuning.ga.BatchLoop`).  Period ``k < K``: formation command (5.25), follower PD, plant;
+    the last period ``K`` only measures the final formation error."""
+
+    def __init__(self, g, leader, x0, offset, dt: float, K, yaw_offset: float, params: QuadParams,
+                 limits: InputLimits, w1: float = GAConfig.w1, w2: float = GAConfig.w2,
+                 record_states: bool = False) -> None:
+        self.controller = FollowerPD(g, dt, params, limits)
+        self.leader, self.offset, self.dt, self.K, self.yaw_offset = leader, offset, dt, K, yaw_offset
+        self.params, self.w1, self.w2 = params, w1, w2
+        self.n_steps = leader.shape[0]                 # K control periods + the final measurement
+        self.substeps = plant_substeps(dt)
+        self.x0 = np.broadcast_to(finite_array("x0", x0), (g.shape[0], 12)).copy()
+        self.x = self.x0
+        self.records = {name: [] for name in FOLLOWER_COST_SIGNALS + ("u", "e") + (("x",) if record_states else ())}
+
+    def step(self, k: int) -> None:
+        x, rec = self.x, self.records
+        v_ref, z_ref, zdot_ref, e = pd_follower_reference(self.leader[k], x, self.offset, self.K,
+                                                          self.yaw_offset)                              # (5.25)
+        if k == self.n_steps - 1:
+            rec["e"].append(e)
+            return
+        u = self.controller(x, v_ref, z_ref, zdot_ref)
+        signals = self.controller.signals
+        for name in FOLLOWER_COST_SIGNALS:
+            rec[name].append(signals[name])
+        rec["u"].append(u)
+        rec["e"].append(e)
+        self.x = plant_step(x, u, self.dt, self.params, self.substeps)
+        if "x" in rec:
+            rec["x"].append(self.x)
+
+    def costs(self) -> np.ndarray:
+        s = {name: np.asarray(self.records[name]) for name in FOLLOWER_COST_SIGNALS + ("u",)}
+        return ise_isc_terms(tuple(s[name] for name in FOLLOWER_COST_SIGNALS), s["u"], self.dt, self.w1, self.w2,
+                             self.params.hover_thrust)                                         # (5.43)-(5.48)
+
 
 def simulate_pd_followers(gains, leader_states, x0, offset, dt: float, K=(1.0, 1.0, 1.0), yaw_offset: float = 0.0,
                           params: QuadParams = QuadParams(), limits: InputLimits = InputLimits()) -> dict:
@@ -40,31 +85,20 @@ def simulate_pd_followers(gains, leader_states, x0, offset, dt: float, K=(1.0, 1
     per-step PD signals (K, B) used by the cost (5.43)-(5.48).  Raises :class:`SingularityError` /
     ``FloatingPointError`` if a follower diverges.
     """
+    loop = _follower_loop(gains, leader_states, x0, offset, dt, K, yaw_offset, params, limits, record_states=True)
+    for k in range(loop.n_steps):
+        loop.step(k)
+    out = {name: np.asarray(values) for name, values in loop.records.items()}
+    out["x"] = np.concatenate([loop.x0[None], out["x"]])
+    return out
+
+
+def _follower_loop(gains, leader_states, x0, offset, dt, K, yaw_offset, params, limits, **kw) -> FollowerLoop:
     g = np.atleast_2d(finite_array("gains", gains))
     leader = finite_array("leader_states", leader_states)
     if leader.ndim != 2 or leader.shape[1] != 12 or leader.shape[0] < 2:
         raise ValueError(f"leader_states must have shape (K+1, 12) with K >= 1, got {leader.shape}")
-    x = np.broadcast_to(finite_array("x0", x0), (g.shape[0], 12)).copy()
-    pd = FollowerPD(g, dt, params, limits)
-    n_steps = leader.shape[0] - 1
-    substeps = plant_substeps(dt)
-    xs = np.empty((n_steps + 1,) + x.shape)
-    us = np.empty((n_steps, g.shape[0], 4))
-    es = np.empty((n_steps + 1, g.shape[0], 3))
-    signals: dict[str, list] = {}
-    xs[0] = x
-    for k in range(n_steps):
-        v_ref, z_ref, zdot_ref, es[k] = pd_follower_reference(leader[k], x, offset, K, yaw_offset)   # (5.25)
-        u = pd(x, v_ref, z_ref, zdot_ref)
-        us[k] = u
-        for key in ("e_vx", "e_vy", "e_z", "e_phi", "e_theta", "e_psidot"):
-            signals.setdefault(key, []).append(pd.signals[key])
-        x = plant_step(x, u, dt, params, substeps)
-        xs[k + 1] = x
-    es[n_steps] = pd_follower_reference(leader[n_steps], x, offset, K, yaw_offset)[3]
-    out = {"x": xs, "u": us, "e": es}
-    out.update({k: np.asarray(v) for k, v in signals.items()})
-    return out
+    return FollowerLoop(g, leader, x0, offset, dt, K, yaw_offset, params, limits, **kw)
 
 
 # --- GA tuning (5.42)-(5.48) -----------------------------------------------------------------------------
@@ -137,26 +171,16 @@ def follower_cost_terms(gains, leader_states, case: FollowerTuningCase, config: 
     """Per-axis costs (5.43)-(5.48) for a batch of follower gain sets (B, 6) -> (B, 6), in the order of
     ``quadlib.tuning.ga.COST_TERMS`` (J_x, J_y, J_z, J_phi, J_theta, J_psi).
 
-    All B followers are simulated together behind the same recorded leader.  If the batch fails numerically,
-    each gain set is re-simulated alone and the diverging ones get ``DIVERGED_COST`` on every term.
+    All B followers are simulated together behind the same recorded leader; the diverging ones get
+    ``DIVERGED_COST`` on every term (:func:`quadlib.tuning.ga.batch_costs`).
     """
-    g = np.atleast_2d(finite_array("gains", gains))
     i = config.follower
     if i >= case.geometry.n_followers:
         raise ValueError(f"FollowerGAConfig.follower = {i} but the geometry has {case.geometry.n_followers} followers")
-    try:
-        with np.errstate(over="raise", invalid="raise"):
-            s = simulate_pd_followers(g, leader_states, np.asarray(case.follower_x0, float),
-                                      case.geometry.offsets_array[i], config.dt, case.geometry.K_array[i],
-                                      case.geometry.yaw_offsets_array[i], params, limits)
-    except (SingularityError, FloatingPointError):
-        if g.shape[0] == 1:
-            return np.full((1, len(COST_TERMS)), DIVERGED_COST)
-        half = g.shape[0] // 2  # bisect down to the diverging gain sets (see quadlib.tuning.ga.cost_terms)
-        return np.vstack([follower_cost_terms(g[:half], leader_states, case, config, params, limits),
-                          follower_cost_terms(g[half:], leader_states, case, config, params, limits)])
-    return ise_isc_terms((s["e_vx"], s["e_vy"], s["e_z"], s["e_phi"], s["e_theta"], s["e_psidot"]), s["u"],
-                         config.dt, config.w1, config.w2, params.hover_thrust)              # (5.43)-(5.48)
+    geometry = case.geometry
+    return batch_costs(_follower_loop(gains, leader_states, np.asarray(case.follower_x0, float),
+                                      geometry.offsets_array[i], config.dt, geometry.K_array[i],
+                                      geometry.yaw_offsets_array[i], params, limits, w1=config.w1, w2=config.w2))
 
 
 def tune_follower_pd(config: FollowerGAConfig = FollowerGAConfig(), case: FollowerTuningCase = FollowerTuningCase(),

@@ -15,6 +15,7 @@ Riemann sums over the control samples.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -22,9 +23,8 @@ import numpy as np
 
 from quadlib.control.pd import FREE_GAIN_NAMES, PD_DERIVATIVES, CascadePD, PDGains
 from quadlib.core.validate import finite_array, positive, positive_int
-from quadlib.simulation.closed_loop import run_closed_loop
 from quadlib.tuning.optimizers import SearchResult, SearchSettings, minimize_box
-from quadlib.vehicle.model import PLANT_INTEGRATORS, SingularityError
+from quadlib.vehicle.model import PLANT_INTEGRATORS, SingularityError, plant_step, plant_substeps
 from quadlib.vehicle.params import InputLimits, QuadParams
 
 #: Per-axis cost names of (4.15)-(4.20).
@@ -98,36 +98,161 @@ def validate_ga_settings(cfg, name: str, n_gains: int, section: str) -> None:
         raise ValueError(f"{name}.seed must be a non-negative integer, got {cfg.seed!r}")
 
 
+class BatchLoop:
+    """A batch of closed loops, one row per gain set, advanced one control period at a time and splittable
+    into row subsets at any period: what :func:`batch_costs` needs.
+
+    Subclasses set :attr:`n_steps`, :attr:`x` (B, 12), :attr:`controller` (a batch controller keeping its
+    per-row memory in array attributes whose leading axis is the batch, e.g. ``CascadePD``) and
+    :attr:`records` (name -> list of per-period arrays with the batch as leading axis), and define
+    :meth:`step` and :meth:`costs`.  Every operation of a step acts on each row alone (NumPy element-wise,
+    CasADi column-wise), so a row's numbers do not depend on the rows beside it.
+    """
+
+    n_steps: int
+    x: np.ndarray
+    controller: Any
+    records: dict[str, list]
+
+    @property
+    def size(self) -> int:
+        return self.x.shape[0]
+
+    def step(self, k: int) -> None:
+        """Advance every row over control period ``k``; raises on divergence (see :func:`batch_costs`)."""
+        raise NotImplementedError
+
+    def costs(self) -> np.ndarray:
+        """(B, 6) cost terms once every period has been stepped."""
+        raise NotImplementedError
+
+    def checkpoint(self) -> tuple:
+        return self.x, dict(vars(self.controller)), {name: len(v) for name, v in self.records.items()}
+
+    def restore(self, saved: tuple) -> None:
+        """Back to :meth:`checkpoint`'s state (the controllers replace their memory arrays, never write into
+        them, so references are enough)."""
+        self.x, memory, lengths = saved
+        self.controller.__dict__.clear()
+        self.controller.__dict__.update(memory)
+        for name, n in lengths.items():
+            del self.records[name][n:]
+
+    def select(self, rows: np.ndarray) -> "BatchLoop":
+        """The loop of ``rows`` alone (positions in this batch), at the same period, with its history."""
+        size = self.size
+        new = copy.copy(self)
+        new.controller = copy.copy(self.controller)
+        for name, value in vars(self.controller).items():
+            if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == size:
+                setattr(new.controller, name, value[rows])
+        new.x = self.x[rows]
+        new.records = {name: [v[rows] for v in values] for name, values in self.records.items()}
+        return new
+
+
+def batch_costs(loop: BatchLoop) -> np.ndarray:
+    """Step every period of ``loop`` and return its (B, 6) costs; a diverging gain set gets
+    :data:`DIVERGED_COST` on every term.
+
+    A period that fails numerically (a gain set reaching the Euler singularity, ``SingularityError``, or an
+    overflow / invalid value, ``FloatingPointError``) is stepped again for each row alone to find the diverging
+    ones; they leave the batch and the others continue from that period.  The numbers are those of the
+    bisection this replaces (split a failing batch in halves, simulate each half again from t = 0, down to the
+    diverging gain sets alone): the rows do not interact, and each surviving row's cost integrals are summed in
+    the group of rows that bisection would have simulated it with (:func:`bisection_groups`), so with the same
+    arrays.  Periods before a failure are never simulated twice.
+    """
+    size = loop.size
+    alive = np.arange(size)                      # the original rows still in ``loop``
+    k = 0
+    while k < loop.n_steps:
+        saved = loop.checkpoint()
+        try:
+            with np.errstate(over="raise", invalid="raise"):
+                loop.step(k)
+            k += 1
+            continue
+        except (SingularityError, FloatingPointError):
+            loop.restore(saved)
+        failing = [i for i in range(loop.size) if _fails_alone(loop, i, k)]
+        if not failing:
+            raise RuntimeError(f"control period {k} fails for the batch but for none of its gain sets alone: "
+                               f"the rows of {type(loop).__name__} are not independent")
+        keep = np.setdiff1d(np.arange(loop.size), failing)
+        alive = alive[keep]
+        if not keep.size:
+            break
+        loop = loop.select(keep)
+    out = np.full((size, len(COST_TERMS)), DIVERGED_COST)
+    position = {row: i for i, row in enumerate(alive)}
+    for lo, hi in bisection_groups(size, set(range(size)) - set(alive.tolist())):
+        out[lo:hi] = loop.select(np.array([position[r] for r in range(lo, hi)])).costs()
+    return out
+
+
+def _fails_alone(loop: BatchLoop, row: int, k: int) -> bool:
+    try:
+        with np.errstate(over="raise", invalid="raise"):
+            loop.select(np.array([row])).step(k)
+    except (SingularityError, FloatingPointError):
+        return True
+    return False
+
+
+def bisection_groups(size: int, diverged: set[int], lo: int = 0) -> list[tuple[int, int]]:
+    """The row ranges ``[lo, hi)`` that halving a batch of ``size`` rows leaves without a diverged row: a range
+    holding one is split in halves (the first ``n // 2`` rows, the rest) until the diverged rows stand alone."""
+    hi = lo + size
+    if not any(lo <= r < hi for r in diverged):
+        return [(lo, hi)]
+    if size == 1:
+        return []
+    half = size // 2
+    return bisection_groups(half, diverged, lo) + bisection_groups(size - half, diverged, lo + half)
+
+
+#: The cascade PD's signals the leader cost (4.15)-(4.20) integrates, in the order of :data:`COST_TERMS`.
+LEADER_COST_SIGNALS = ("e_xb", "e_yb", "e_z", "e_phi", "e_theta", "e_psi")
+
+
+class LeaderLoop(BatchLoop):
+    """B leader closed loops (cascade PD (4.1)-(4.13) on the plant) of the GA cost, as
+    :func:`quadlib.simulation.closed_loop.run_closed_loop` runs them (the same calls in the same order)."""
+
+    def __init__(self, g, reference, x0_batch, config: GAConfig, params: QuadParams, limits: InputLimits) -> None:
+        self.controller = CascadePD(g, reference, config.dt, params, limits, derivative=config.pd_derivative)
+        self.config, self.params = config, params
+        self.n_steps = int(round(config.t_final / config.dt))
+        self.t = config.dt * np.arange(self.n_steps + 1)
+        self.substeps = plant_substeps(config.dt, config.plant_integrator)
+        self.x = np.array(x0_batch, dtype=float)
+        self.records = {name: [] for name in LEADER_COST_SIGNALS + ("u",)}
+
+    def step(self, k: int) -> None:
+        u = self.controller(self.t[k], self.x)
+        signals = self.controller.signals
+        for name, values in self.records.items():
+            values.append(signals[name])
+        self.x = plant_step(self.x, u, self.config.dt, self.params, self.substeps, self.config.plant_integrator)
+
+    def costs(self) -> np.ndarray:
+        s = {name: np.asarray(v) for name, v in self.records.items()}
+        thrust_offset = self.params.hover_thrust if self.config.thrust_cost == "corrective" else 0.0
+        return ise_isc_terms(tuple(s[name] for name in LEADER_COST_SIGNALS), s["u"], self.config.dt,
+                             self.config.w1, self.config.w2, thrust_offset)
+
+
 def cost_terms(gains, reference, x0, config: GAConfig, params: QuadParams = QuadParams(),
                limits: InputLimits = InputLimits()) -> np.ndarray:
     """Per-axis costs (4.15)-(4.20) for a batch of gain sets ``(B, 8)`` -> array ``(B, 6)``.
 
-    All B closed loops are simulated together.  If the batch fails numerically (a diverging gain set
-    reaching the Euler singularity), it is split in halves and each half re-simulated, down to the diverging
-    gain sets alone, which get :data:`DIVERGED_COST` on every term (about log2(B) extra batches per diverging
-    set instead of B single runs).
+    All B closed loops are simulated together; a diverging gain set gets :data:`DIVERGED_COST` on every
+    term (:func:`batch_costs`).
     """
     g = np.atleast_2d(finite_array("gains", gains))
     x0_batch = np.broadcast_to(np.asarray(x0, dtype=float), (g.shape[0], 12)).copy()
-    try:
-        return _simulate_costs(g, reference, x0_batch, config, params, limits)
-    except (SingularityError, FloatingPointError):
-        if g.shape[0] == 1:
-            return np.full((1, len(COST_TERMS)), DIVERGED_COST)
-        half = g.shape[0] // 2
-        return np.vstack([cost_terms(g[:half], reference, x0_batch[:half], config, params, limits),
-                          cost_terms(g[half:], reference, x0_batch[half:], config, params, limits)])
-
-
-def _simulate_costs(g, reference, x0_batch, config, params, limits) -> np.ndarray:
-    pd = CascadePD(g, reference, config.dt, params, limits, derivative=config.pd_derivative)
-    with np.errstate(over="raise", invalid="raise"):
-        res = run_closed_loop(pd, reference, x0_batch, config.t_final, config.dt, params, record_signals=True,
-                              integrator=config.plant_integrator)
-    s = res.signals
-    thrust_offset = params.hover_thrust if config.thrust_cost == "corrective" else 0.0
-    return ise_isc_terms((s["e_xb"], s["e_yb"], s["e_z"], s["e_phi"], s["e_theta"], s["e_psi"]), s["u"],
-                         config.dt, config.w1, config.w2, thrust_offset)
+    return batch_costs(LeaderLoop(g, reference, x0_batch, config, params, limits))
 
 
 def ise_isc_terms(errors, u, dt: float, w1: float, w2: float, thrust_offset: float) -> np.ndarray:

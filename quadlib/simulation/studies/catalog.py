@@ -66,7 +66,9 @@ def _robustness(quick: bool) -> StudyDefinition:
         name="robustness-quick" if quick else "robustness", run_kind="formation",
         factors={"controller": ("pd", "nmpc"), "follower_reference": ("prediction", "naive"),
                  "estimator": (False, True), "t_final": (2.0,) if quick else (8.0,)},
-        sweeps=sweeps, seeds=(0,) if quick else (0, 1),
+        # one seed in full size too: 94 runs, about 2.5 CPU-minutes, so that `make reproduce` (notebook 07)
+        # stays within its budget beside the other notebooks (two seeds: 188 runs, 324 CPU-seconds)
+        sweeps=sweeps, seeds=(0,),
         description="chapter-5 'V' formation under plant disturbances, one factor at a time: wind (mean 0-25 m/s, "
                     "gusts), GPS noise (x1-x50 RTK), sensor presets, mass/inertia mismatch, leader-link loss; "
                     "PD vs NMPC, prediction vs naive references, with and without the EKF")
