@@ -51,9 +51,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="folder receiving figures/ and results/ (relative to the current directory)")
     rep.add_argument("--reports-dir", type=Path, default=None,
                      help="folder receiving executed notebooks and HTML (relative to the current directory)")
-    rep.add_argument("-j", "--jobs", "--workers", dest="jobs", type=int, default=None, metavar="N",
+    how = rep.add_mutually_exclusive_group()
+    how.add_argument("-j", "--jobs", "--workers", dest="jobs", type=int, default=None, metavar="N",
                      help="notebooks run at once: worker processes of the Dask LocalCluster (default: the cores)")
-    rep.add_argument("--serial", action="store_true",
+    how.add_argument("--serial", action="store_true",
                      help="one notebook after another in this process, no cluster (debugging)")
     rep.add_argument("-p", "--parameter", nargs=2, action="append", metavar=("NAME", "VALUE"),
                      help="a notebook parameter (as papermill's -p); a name the notebooks do not declare is an "

@@ -99,7 +99,8 @@ def test_a_killed_run_releases_its_lock_and_publishes_nothing(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", _script(body)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "written"
-        staged = list((tmp_path / "reports").glob(publish.STAGING_PREFIX + f"*/{publish.JOBS_FOLDER}/*/results/partial.json"))
+        pattern = publish.STAGING_PREFIX + f"*/{publish.JOBS_FOLDER}/*/results/partial.json"   # the job's own copy
+        staged = list((tmp_path / "reports").glob(pattern))
         assert len(staged) == 1
         with pytest.raises(publish.OutputBusyError):
             with publish.exclusive(tmp_path):

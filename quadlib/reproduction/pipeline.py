@@ -21,6 +21,7 @@ Kernels are the venv's ``quadlib`` kernel (:mod:`quadlib.reproduction.kernel`); 
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -257,15 +258,22 @@ def run_job(job: jobs.Job, staging: Path, base: dict, output_root: Path, reports
         from distributed import secede
 
         secede()
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _children_cpu()
     before = publish.snapshot(staging)
     executed = execute_notebook(job.notebook, job_parameters(job, base, staging, scheduler), reports_dir, timeout,
                                 progress_bar=progress_bar, notebooks_dir=notebooks_dir, report_name=job.key)
     written = publish.written_between(before, publish.snapshot(staging))
     show_final_paths(executed, staging, output_root)
     to_html(executed)
-    return {"written": written, "seconds": time.perf_counter() - t0,
+    return {"written": written, "seconds": time.perf_counter() - t0, "kernel_cpu_seconds": _children_cpu() - cpu0,
             "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+
+
+def _children_cpu() -> float:
+    """CPU seconds [s] of this process's finished child processes (the notebook's kernel, once it has exited;
+    on a shared machine a job's wall time says little without it)."""
+    times = os.times()
+    return times.children_user + times.children_system
 
 
 @dataclass(frozen=True)
@@ -344,9 +352,11 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
             figures = [p for p in written if p.startswith("figures/")]
             results = [p for p in written if p.startswith("results/")]
             entries[job.key] = {"figures": figures, "results": results, "seconds": round(outcome["seconds"], 1),
-                                "quick": quick, "profile": job.profile, "finished": outcome["finished"]}
-            logger.info("%s: done in %.1f s (%s mode; wrote %d figure file(s), %d results file(s))", job.key,
-                        outcome["seconds"], mode, len(figures), len(results))
+                                "kernel_cpu_seconds": round(outcome["kernel_cpu_seconds"], 1), "quick": quick,
+                                "profile": job.profile, "finished": outcome["finished"]}
+            logger.info("%s: done in %.1f s, its kernel %.1f CPU-s (%s mode; wrote %d figure file(s), %d results "
+                        "file(s))", job.key, outcome["seconds"], outcome["kernel_cpu_seconds"], mode, len(figures),
+                        len(results))
 
         t0 = time.perf_counter()
         try:
@@ -354,9 +364,9 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
             publish.publish(staging, output_root)
         finally:
             publish.discard_staging(staging)
-        total = sum(e["seconds"] for e in entries.values())
-        logger.info("all %d job(s) in %.1f s of wall time (%.1f s summed over the jobs)", len(plan),
-                    time.perf_counter() - t0, total)
+        logger.info("all %d job(s) in %.1f s of wall time (%.1f s summed over the jobs; their kernels %.1f CPU-s)",
+                    len(plan), time.perf_counter() - t0, sum(e["seconds"] for e in entries.values()),
+                    sum(e["kernel_cpu_seconds"] for e in entries.values()))
         index_page.record_runs(reports_dir, entries)
         index = index_page.write_index(reports_dir, output_root,
                                        report_entries(available_notebooks(notebooks_dir, specs)))
