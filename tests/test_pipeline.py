@@ -30,7 +30,8 @@ def fake_execute(write=None):
     """An ``execute_notebook`` stand-in: writes ``write(output_root)`` files and an empty executed notebook."""
     import nbformat
 
-    def execute(name, params, reports_dir, timeout, progress_bar=False, notebooks_dir=None, report_name=None):
+    def execute(name, params, reports_dir, timeout, progress_bar=False, notebooks_dir=None, report_name=None,
+                usage=None):
         root = Path(params["OUTPUT_ROOT"])
         for rel, text in (write(name) if write else {}).items():
             (root / rel).parent.mkdir(parents=True, exist_ok=True)

@@ -78,6 +78,7 @@ def test_jobs_overlap_run_in_dependency_order_and_each_owns_what_it_wrote(tmp_pa
     assert manifest["03_c.as_run"]["results"] == ["results/as_run/c.json"]
     assert manifest["03_c.as_run"]["figures"] == ["figures/as_run/fig_c.png"]
     assert manifest["03_c"]["results"] == ["results/as_written/c.json"]
+    assert all(entry["kernel_cpu_seconds"] > 0 for entry in manifest.values())     # read from each kernel
     reports = index.parent
     for key in ("01_a", "02_b", "03_c", "03_c.as_run"):
         assert (reports / f"{key}.ipynb").is_file() and (reports / f"{key}.html").is_file()

@@ -21,7 +21,6 @@ Kernels are the venv's ``quadlib`` kernel (:mod:`quadlib.reproduction.kernel`); 
 from __future__ import annotations
 
 import logging
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -156,11 +155,12 @@ def kernel_log(reports_dir: Path, name: str) -> Path:
 
 
 def run_notebook(source: Path, target: Path, parameters: dict, timeout: int, log: Path,
-                 progress_bar: bool = False) -> Path:
+                 progress_bar: bool = False, usage: dict | None = None) -> Path:
     """Execute the notebook ``source`` with papermill on the venv's ``quadlib`` kernel into ``target``.
 
     The kernel's own log goes to ``log`` (removed when empty); a failing cell raises
-    :class:`NotebookExecutionError` naming the notebook and the cell.
+    :class:`NotebookExecutionError` naming the notebook and the cell.  ``usage`` (a dict) receives
+    ``kernel_cpu_seconds``, the kernel's CPU time [s] read just before it is shut down.
     """
     import papermill
     from papermill.exceptions import PapermillExecutionError
@@ -174,7 +174,7 @@ def run_notebook(source: Path, target: Path, parameters: dict, timeout: int, log
             str(source), str(target), parameters=parameters, kernel_name=KERNEL_NAME, cwd=str(source.parent),
             execution_timeout=timeout, log_output=False, request_save_on_cell_execute=False,
             progress_bar={"desc": f"{source.stem} (cells)", "leave": False} if progress_bar else False,
-            kernel_manager_class=pipeline_kernel_manager(log))
+            kernel_manager_class=_measured(pipeline_kernel_manager(log), usage if usage is not None else {}))
     except PapermillExecutionError as exc:
         where = f"; the kernel's log: {log}" if log.stat().st_size else ""
         raise NotebookExecutionError(
@@ -188,10 +188,31 @@ def run_notebook(source: Path, target: Path, parameters: dict, timeout: int, log
     return target
 
 
+def _measured(manager: type, usage: dict) -> type:
+    """``manager`` that writes its kernel's CPU seconds into ``usage`` when shutting the kernel down."""
+    async def shutdown_kernel(self, now: bool = False, restart: bool = False):
+        if not restart:
+            usage["kernel_cpu_seconds"] = _process_cpu(getattr(self.provisioner, "pid", None))
+        return await manager.shutdown_kernel(self, now=now, restart=restart)
+    return type(manager.__name__, (manager,), {"shutdown_kernel": shutdown_kernel})
+
+
+def _process_cpu(pid: int | None) -> float | None:
+    """User + system CPU seconds [s] of process ``pid`` and its finished children (``None`` if unknown)."""
+    import psutil
+
+    try:
+        times = psutil.Process(pid).cpu_times()
+    except (psutil.Error, TypeError, ValueError):
+        return None
+    return times.user + times.system + times.children_user + times.children_system
+
+
 def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: int, progress_bar: bool = False,
-                     notebooks_dir: Path | str | None = None, report_name: str | None = None) -> Path:
+                     notebooks_dir: Path | str | None = None, report_name: str | None = None,
+                     usage: dict | None = None) -> Path:
     """Execute ``<notebooks_dir>/<name>.ipynb`` (parameters checked first) into
-    ``reports_dir/<report_name>.ipynb`` (default ``report_name``: ``name``)."""
+    ``reports_dir/<report_name>.ipynb`` (default ``report_name``: ``name``); ``usage``: see :func:`run_notebook`."""
     source = (Path(notebooks_dir) if notebooks_dir is not None else NOTEBOOKS_DIR) / f"{name}.ipynb"
     if not source.exists():
         raise ValueError(f"no notebook named {name!r} in {source.parent}; available: "
@@ -199,7 +220,7 @@ def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: in
     check_parameters(source, parameters)
     report_name = report_name or name
     return run_notebook(source, Path(reports_dir) / f"{report_name}.ipynb", parameters, timeout,
-                        kernel_log(reports_dir, report_name), progress_bar=progress_bar)
+                        kernel_log(reports_dir, report_name), progress_bar=progress_bar, usage=usage)
 
 
 def show_final_paths(executed: Path, staging: Path, output_root: Path) -> None:
@@ -258,22 +279,17 @@ def run_job(job: jobs.Job, staging: Path, base: dict, output_root: Path, reports
         from distributed import secede
 
         secede()
-    t0, cpu0 = time.perf_counter(), _children_cpu()
+    t0, usage = time.perf_counter(), {}
     before = publish.snapshot(staging)
     executed = execute_notebook(job.notebook, job_parameters(job, base, staging, scheduler), reports_dir, timeout,
-                                progress_bar=progress_bar, notebooks_dir=notebooks_dir, report_name=job.key)
+                                progress_bar=progress_bar, notebooks_dir=notebooks_dir, report_name=job.key,
+                                usage=usage)
     written = publish.written_between(before, publish.snapshot(staging))
     show_final_paths(executed, staging, output_root)
     to_html(executed)
-    return {"written": written, "seconds": time.perf_counter() - t0, "kernel_cpu_seconds": _children_cpu() - cpu0,
-            "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
-
-
-def _children_cpu() -> float:
-    """CPU seconds [s] of this process's finished child processes (the notebook's kernel, once it has exited;
-    on a shared machine a job's wall time says little without it)."""
-    times = os.times()
-    return times.children_user + times.children_system
+    return {"written": written, "seconds": time.perf_counter() - t0,
+            "kernel_cpu_seconds": usage.get("kernel_cpu_seconds"),       # a job's wall time says little on a
+            "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}   # shared machine without it
 
 
 @dataclass(frozen=True)
@@ -341,7 +357,7 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
             return (job_staging, base, output_root, reports_dir, timeout, notebooks_dir, progress_bar)
 
         def finish(job: jobs.Job, outcome: dict) -> None:
-            written = outcome["written"]
+            written, cpu = outcome["written"], outcome["kernel_cpu_seconds"]
             for rel in written:
                 other = writers.get(rel)
                 if other is not None and other not in _ancestors(plan, job):
@@ -352,11 +368,11 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
             figures = [p for p in written if p.startswith("figures/")]
             results = [p for p in written if p.startswith("results/")]
             entries[job.key] = {"figures": figures, "results": results, "seconds": round(outcome["seconds"], 1),
-                                "kernel_cpu_seconds": round(outcome["kernel_cpu_seconds"], 1), "quick": quick,
+                                "kernel_cpu_seconds": None if cpu is None else round(cpu, 1), "quick": quick,
                                 "profile": job.profile, "finished": outcome["finished"]}
-            logger.info("%s: done in %.1f s, its kernel %.1f CPU-s (%s mode; wrote %d figure file(s), %d results "
-                        "file(s))", job.key, outcome["seconds"], outcome["kernel_cpu_seconds"], mode, len(figures),
-                        len(results))
+            logger.info("%s: done in %.1f s, its kernel %s CPU-s (%s mode; wrote %d figure file(s), %d results "
+                        "file(s))", job.key, outcome["seconds"], "?" if cpu is None else f"{cpu:.1f}", mode,
+                        len(figures), len(results))
 
         t0 = time.perf_counter()
         try:
@@ -366,7 +382,7 @@ def reproduce(quick: bool = False, only: list[str] | None = None, output_root: P
             publish.discard_staging(staging)
         logger.info("all %d job(s) in %.1f s of wall time (%.1f s summed over the jobs; their kernels %.1f CPU-s)",
                     len(plan), time.perf_counter() - t0, sum(e["seconds"] for e in entries.values()),
-                    sum(e["kernel_cpu_seconds"] for e in entries.values()))
+                    sum(e["kernel_cpu_seconds"] or 0.0 for e in entries.values()))
         index_page.record_runs(reports_dir, entries)
         index = index_page.write_index(reports_dir, output_root,
                                        report_entries(available_notebooks(notebooks_dir, specs)))
