@@ -138,8 +138,9 @@ class BatchLoop:
         for name, n in lengths.items():
             del self.records[name][n:]
 
-    def select(self, rows: np.ndarray) -> "BatchLoop":
-        """The loop of ``rows`` alone (positions in this batch), at the same period, with its history."""
+    def select(self, rows: np.ndarray, history: bool = True) -> "BatchLoop":
+        """The loop of ``rows`` alone (positions in this batch), at the same period, with its recorded history
+        (or, ``history=False``, with empty records: enough to try the next period)."""
         size = self.size
         new = copy.copy(self)
         new.controller = copy.copy(self.controller)
@@ -147,7 +148,7 @@ class BatchLoop:
             if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == size:
                 setattr(new.controller, name, value[rows])
         new.x = self.x[rows]
-        new.records = {name: [v[rows] for v in values] for name, values in self.records.items()}
+        new.records = {name: [v[rows] for v in values] if history else [] for name, values in self.records.items()}
         return new
 
 
@@ -194,7 +195,7 @@ def batch_costs(loop: BatchLoop) -> np.ndarray:
 def _fails_alone(loop: BatchLoop, row: int, k: int) -> bool:
     try:
         with np.errstate(over="raise", invalid="raise"):
-            loop.select(np.array([row])).step(k)
+            loop.select(np.array([row]), history=False).step(k)
     except (SingularityError, FloatingPointError):
         return True
     return False
