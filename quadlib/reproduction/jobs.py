@@ -156,6 +156,8 @@ def execute_jobs(jobs: list[Job], prepare: Callable[[Job], tuple], finish: Calla
                     started.add(job.key)
                     running[client.submit(task, job, *args, scheduler=address, key=f"notebook-{job.key}",
                                           priority=job.priority, pure=False)] = job
+                if not running:                       # cannot happen for a plan from plan_jobs
+                    raise RuntimeError(f"no job can start; waiting: {sorted(set(j.key for j in jobs) - done)}")
                 finished, _ = wait(list(running), return_when="FIRST_COMPLETED")
                 for future in finished:
                     job = running.pop(future)
