@@ -1,6 +1,7 @@
-"""Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...] [-p NAME VALUE ...] [--jobs N | --serial]``,
-``python -m quadlib bench``, ``python -m quadlib study <name> [--quick] [--scheduler tcp://host:8786]
-[--output DIR]`` and ``python -m quadlib kernel`` (registers the notebooks' Jupyter kernel)."""
+"""Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...] [-p NAME VALUE ...]
+[--jobs N | --serial]``, ``python -m quadlib bench``, ``python -m quadlib study <name> [--quick]
+[--scheduler tcp://host:8786] [--output DIR]`` and ``python -m quadlib kernel`` (registers the notebooks'
+Jupyter kernel)."""
 from __future__ import annotations
 
 import argparse

@@ -66,8 +66,8 @@ def _robustness(quick: bool) -> StudyDefinition:
         name="robustness-quick" if quick else "robustness", run_kind="formation",
         factors={"controller": ("pd", "nmpc"), "follower_reference": ("prediction", "naive"),
                  "estimator": (False, True), "t_final": (2.0,) if quick else (8.0,)},
-        # one seed in full size too: 94 runs, about 2.5 CPU-minutes, so that `make reproduce` (notebook 07)
-        # stays within its budget beside the other notebooks (two seeds: 188 runs, 324 CPU-seconds)
+        # one seed in full size too: 94 runs, half the CPU of the two-seed version (188 runs, 324 CPU-seconds),
+        # so that `make reproduce` (notebook 07) stays within its budget beside the other notebooks
         sweeps=sweeps, seeds=(0,),
         description="chapter-5 'V' formation under plant disturbances, one factor at a time: wind (mean 0-25 m/s, "
                     "gusts), GPS noise (x1-x50 RTK), sensor presets, mass/inertia mismatch, leader-link loss; "
