@@ -364,6 +364,8 @@ class SampledReference:
         return states
 
     def __getattr__(self, name: str):
+        if name == "reference":                  # not set yet (copying, unpickling): no recursion
+            raise AttributeError(name)
         return getattr(self.reference, name)
 
 
