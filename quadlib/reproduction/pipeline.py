@@ -21,6 +21,7 @@ Kernels are the venv's ``quadlib`` kernel (:mod:`quadlib.reproduction.kernel`); 
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -198,14 +199,14 @@ def _measured(manager: type, usage: dict) -> type:
 
 
 def _process_cpu(pid: int | None) -> float | None:
-    """User + system CPU seconds [s] of process ``pid`` and its finished children (``None`` if unknown)."""
-    import psutil
-
+    """User + system CPU seconds [s] of process ``pid`` and its finished children, from ``/proc/<pid>/stat``
+    (``None`` where there is no such file: not Linux, or the process is gone)."""
     try:
-        times = psutil.Process(pid).cpu_times()
-    except (psutil.Error, TypeError, ValueError):
+        fields = Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, TypeError, ValueError, IndexError):
         return None
-    return times.user + times.system + times.children_user + times.children_system
+    utime, stime, cutime, cstime = (int(v) for v in fields[11:15])   # fields 14-17 of proc(5)
+    return (utime + stime + cutime + cstime) / os.sysconf("SC_CLK_TCK")
 
 
 def execute_notebook(name: str, parameters: dict, reports_dir: Path, timeout: int, progress_bar: bool = False,
