@@ -8,29 +8,33 @@ scores each candidate metric definition, :func:`ablation` turns each switch off 
 gathers it all (``results/profile_evidence.json``).  The runs use the
 Table 4.3 gains under both profiles, so that the profile, not the tuning, is what differs.
 
-The chapter-5 formation takes the profile's length, EKF tuning and metric definitions, but not yet its PD
-derivative and plant integrator (:data:`CHAPTER5_NOT_WIRED`: ``quadlib.simulation.formation`` and the
-followers' PD have no such option yet); :func:`follower_lag_pct` gives the analytic check of the followers' z
-cell meanwhile.
+The chapter-5 formation takes every switch too (length, EKF tuning, metric definitions, the PD derivative of
+the leader's and the followers' PDs, the plant integrator); :func:`follower_lag_pct` gives the analytic check
+of the followers' z cell.
+
+The notebooks 02-05 take a papermill parameter ``PROFILE``: :func:`notebook_profile` validates it and puts
+the notebook's figures and tables in the profile's folders (:func:`output_dirs`: the repository's
+``figures/`` and ``results/`` for ``as_written``, ``figures/as_run/`` and ``results/as_run/`` for ``as_run``).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
 import numpy as np
 
-from quadlib.control.nmpc import NMPC, NMPCController, NMPCSettings
-from quadlib.control.pd import PD_DERIVATIVES, PD_DT, CascadePD, PDGains
+from quadlib.control.nmpc import NMPCSettings
+from quadlib.control.pd import PD_DERIVATIVES, PD_DT, PDGains
 from quadlib.core.validate import finite_scalar, positive
-from quadlib.estimation.ekf import EKF, Q_TIME_BASES, EKFSettings
+from quadlib.estimation.ekf import Q_TIME_BASES, EKFSettings
 from quadlib.estimation.noise import NoiseModel
 from quadlib.reproduction.metrics import (ERROR_DEFINITIONS, SETTLING_DEFINITIONS, follower_tracking_table,
                                           tracking_table)
 from quadlib.reproduction.results import thesis_reported
-from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.simulation.closed_loop import Result
 from quadlib.simulation.formation import FormationScenario, run_formation
-from quadlib.simulation.scenarios import chapter4_x0
+from quadlib.simulation.scenarios import chapter4_x0, run_chapter4_nmpc, run_chapter4_pd
 from quadlib.tuning.ga import THRUST_COSTS, GAConfig, infer_w2
 from quadlib.vehicle.model import PLANT_INTEGRATORS
 from quadlib.vehicle.params import InputLimits, QuadParams
@@ -46,8 +50,8 @@ _USES_EKF = {"table_4_5_full_state": False, "table_4_6_ekf": True,
              "table_5_3_follower_full_state": False, "table_5_4_follower_ekf": True}
 #: The full-state tables (the 44 cells that do not depend on the unknown injected noise): scored by default.
 FULL_STATE_TABLES = ("table_4_5_full_state", "table_5_3_follower_full_state")
-#: Profile fields the chapter-5 formation does not take yet (its runs keep the as_written values).
-CHAPTER5_NOT_WIRED = ("pd_derivative", "plant_integrator")
+#: Profile fields the chapter-5 formation does not take (none since the formation engine takes them all).
+CHAPTER5_NOT_WIRED = ()
 #: The scored metric columns (Overshoot is left out: the thesis prints it for psi only).
 SCORED_METRICS = ("error_pct", "tr5_s")
 
@@ -168,6 +172,66 @@ def get_profile(name: str) -> Profile:
     return PROFILES[name]
 
 
+def profile_parameter(PROFILE) -> Profile:  # noqa: N803 (the papermill name)
+    """The profile a notebook's ``PROFILE`` parameter names; ``ValueError`` naming ``PROFILE``, its value and
+    the allowed values otherwise."""
+    if not isinstance(PROFILE, str) or PROFILE not in PROFILES:
+        raise ValueError(f"PROFILE must be one of {sorted(PROFILES)}, got {PROFILE!r}")
+    return PROFILES[PROFILE]
+
+
+#: Sub-folder of ``figures/`` and ``results/`` receiving each profile's outputs ('' = the folders themselves).
+PROFILE_SUBFOLDER = {"as_written": "", "as_run": "as_run"}
+
+
+def output_dirs(profile: Profile | str, output_root: str | Path) -> tuple[Path, Path]:
+    """``(figures_dir, results_dir)`` of ``profile`` under ``output_root`` (created): ``figures/`` and
+    ``results/`` for ``as_written``, ``figures/as_run/`` and ``results/as_run/`` for ``as_run``; the file
+    names inside are the same under both."""
+    name = profile.name if isinstance(profile, Profile) else profile_parameter(profile).name
+    if name not in PROFILE_SUBFOLDER:
+        raise ValueError(f"profile must be one of {sorted(PROFILE_SUBFOLDER)}, got {name!r}")
+    root = Path(output_root)
+    dirs = tuple(root / kind / PROFILE_SUBFOLDER[name] for kind in ("figures", "results"))
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    return dirs
+
+
+def notebook_profile(PROFILE, ctx):  # noqa: N803 (the papermill name)
+    """``(profile, ctx)`` for a notebook: the validated ``PROFILE`` and the notebook context
+    (:class:`quadlib.reproduction.notebook.NotebookContext`) writing to the profile's folders.  Under
+    ``as_run`` the simulated length is the profile's (20 s), or the notebook's if shorter (quick mode);
+    under ``as_written`` the context is returned unchanged."""
+    profile = profile_parameter(PROFILE)
+    if profile == AS_WRITTEN:
+        return profile, ctx
+    figures_dir, results_dir = output_dirs(profile, ctx.output_root)
+    return profile, replace(ctx, figures_dir=figures_dir, results_dir=results_dir,
+                            t_final=min(ctx.t_final, profile.t_final))
+
+
+def chapter4_options(profile: Profile, controller: str = "PD") -> dict:
+    """The keywords of :func:`quadlib.simulation.scenarios.run_chapter4_pd` / ``run_chapter4_nmpc`` that carry
+    ``profile``'s switches (the as_written values are those functions' defaults)."""
+    out = {"integrator": profile.plant_integrator, "yaw_first_step": profile.yaw_first_step,
+           "q_time_basis": profile.ekf_q_time_basis}
+    if controller == "PD":
+        out["derivative"] = profile.pd_derivative
+    return out
+
+
+def chapter5_options(profile: Profile) -> dict:
+    """The :class:`quadlib.simulation.formation.FormationScenario` fields that carry ``profile``'s switches
+    (the EKF tuning needs the control period: :func:`chapter5_ekf`)."""
+    return {"pd_derivative": profile.pd_derivative, "plant_integrator": profile.plant_integrator}
+
+
+def chapter5_ekf(profile: Profile, dt: float) -> EKFSettings:
+    """The formation's EKF settings (4.79) at the control period ``dt`` [s] under ``profile``."""
+    return EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis)
+
+
 def _switch(name: str) -> Switch:
     by_name = {s.name: s for s in SWITCHES + DROPPED_SWITCHES}
     if name not in by_name:
@@ -221,37 +285,27 @@ def run_chapter4(profile: Profile, controller: str, ekf: bool = False, gains: PD
                  limits: InputLimits = InputLimits(), noise: NoiseModel | None = None) -> Result:
     """One section-4.5 run under ``profile``: ``controller`` ``'PD'`` (gains default: Table 4.3) or ``'NMPC'``
     (settings default: Table 4.4, backend ``rti``), full-state or EKF-based (seeded noise)."""
-    ref = reference(profile, params)
     if controller == "PD":
-        gains = gains or PDGains.thesis_table_4_3()
-        dt = PD_DT
-        ctrl = CascadePD(gains, ref, dt, params, limits, derivative=profile.pd_derivative)
+        result = run_chapter4_pd(gains or PDGains.thesis_table_4_3(), profile.t_final, params, limits, ekf=ekf,
+                                 noise=noise, seed=seed, **chapter4_options(profile, "PD"))
     elif controller == "NMPC":
-        settings = nmpc_settings or NMPCSettings()
-        dt = settings.dt
-        ctrl = NMPCController(NMPC(settings, params, limits), ref)
+        result = run_chapter4_nmpc(nmpc_settings or NMPCSettings(), profile.t_final, params, limits, ekf=ekf,
+                                   noise=noise, seed=seed, **chapter4_options(profile, "NMPC"))
     else:
         raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
-    meta = {"controller": controller, "ekf": ekf, "seed": seed, "profile": describe(profile)}
-    if controller == "NMPC":
-        meta["horizon"] = settings.horizon
-    estimator = rng = None
-    if ekf:
-        estimator = EKF(EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis), params, x0=chapter4_x0())
-        noise, rng = noise or NoiseModel(), np.random.default_rng(seed)
-    return run_closed_loop(ctrl, ref, chapter4_x0(), profile.t_final, dt, params, estimator=estimator,
-                           noise=noise if ekf else None, rng=rng, integrator=profile.plant_integrator,
-                           meta=meta)
+    result.meta["profile"] = describe(profile)
+    return result
 
 
-def run_chapter5(profile: Profile, controller: str, ekf: bool = False, seed: int = 0):
-    """The section-5.3 formation under ``profile`` (length, EKF tuning; see :data:`CHAPTER5_NOT_WIRED`)."""
+def run_chapter5(profile: Profile, controller: str, ekf: bool = False, seed: int = 0, **overrides):
+    """The section-5.3 formation under ``profile`` (every switch; gains default: Tables 4.3 and 5.1)."""
     if controller not in ("PD", "NMPC"):
         raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
     dt = NMPCSettings().dt if controller == "NMPC" else PD_DT
-    overrides = {"ekf": EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis)} if ekf else {}
+    if ekf:
+        overrides.setdefault("ekf", chapter5_ekf(profile, dt))
     return run_formation(FormationScenario.thesis(controller.lower(), estimator=ekf, t_final=profile.t_final,
-                                                  dt=dt, seed=seed, **overrides))
+                                                  dt=dt, seed=seed, **chapter5_options(profile), **overrides))
 
 
 def profile_runs(profile: Profile, tables=FULL_STATE_TABLES, seed: int = 0) -> dict[str, dict]:
@@ -265,13 +319,13 @@ def profile_runs(profile: Profile, tables=FULL_STATE_TABLES, seed: int = 0) -> d
 
 
 def profile_table(profile: Profile, key: str, runs: dict, error_definition: str | None = None,
-                  settling_definition: str | None = None) -> dict:
+                  settling_definition: str | None = None, follower: int = 1) -> dict:
     """Table ``key``-shaped metrics of ``runs`` (``{"PD": ..., "NMPC": ...}``) under the profile's definitions
-    (or the ones given); chapter-5 tables describe follower F1, as the thesis's."""
+    (or the ones given); chapter-5 tables describe ``follower`` (1 = F1, as the thesis's; 2 = F2)."""
     error_definition = error_definition or profile.error_definition
     settling_definition = settling_definition or profile.settling_definition
     if key in CHAPTER5_TABLES:
-        return {c: follower_tracking_table(r, 1, error_definition=error_definition,
+        return {c: follower_tracking_table(r, follower, error_definition=error_definition,
                                            settling_definition=settling_definition) for c, r in runs.items()}
     out = {}
     for controller, result in runs.items():
@@ -279,7 +333,7 @@ def profile_table(profile: Profile, key: str, runs: dict, error_definition: str 
         if controller == "NMPC":
             preview = float(result.meta["horizon"]) * float(result.meta["dt"])
         out[controller] = tracking_table(
-            result, yaw_switch_times=reference(profile).yaw.switch_times(profile.t_final), preview_s=preview,
+            result, yaw_switch_times=reference(profile).yaw.switch_times(float(result.t[-1])), preview_s=preview,
             error_definition=error_definition, settling_definition=settling_definition,
             yaw_step_time=profile.yaw_first_step)
     return out
@@ -331,29 +385,50 @@ def score_profile(profile: Profile | str, tables=FULL_STATE_TABLES, runs: dict |
     return score
 
 
-#: Profile fields the runs of each table depend on (the others only change how runs are measured or tuned).
-RUN_FIELDS = {key: ("pd_derivative", "plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis")
-              for key in CHAPTER4_TABLES}
-RUN_FIELDS.update({key: ("t_final", "ekf_q_time_basis") for key in CHAPTER5_TABLES})
+#: Profile fields the runs of each controller depend on (the others only change how runs are measured or
+#: tuned): the NMPC has no PD, the formation's leader reference has no yaw step.
+RUN_FIELDS = {
+    "chapter_4": {"PD": ("pd_derivative", "plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis"),
+                  "NMPC": ("plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis")},
+    "chapter_5": {"PD": ("pd_derivative", "plant_integrator", "t_final", "ekf_q_time_basis"),
+                  "NMPC": ("plant_integrator", "t_final", "ekf_q_time_basis")},
+}
 
 
 class RunCache:
-    """The runs of profiles, made once per table and per value of the fields those runs depend on."""
+    """The runs of profiles, made once per table, controller and value of the fields those runs depend on
+    (:data:`RUN_FIELDS`); ``preset`` runs (e.g. loaded from a notebook's cache) are used as they are."""
 
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
-        self._runs: dict[tuple, dict] = {}
+        self._runs: dict[tuple, object] = {}
+
+    def _key(self, profile: Profile, table: str, controller: str) -> tuple:
+        if table not in _USES_EKF:
+            raise ValueError(f"tables must be among {sorted(_USES_EKF)}, got {table!r}")
+        chapter = "chapter_4" if table in CHAPTER4_TABLES else "chapter_5"
+        return (chapter, controller, _USES_EKF[table]) + tuple(getattr(profile, f)
+                                                              for f in RUN_FIELDS[chapter][controller])
+
+    def preset(self, profile: Profile, table: str, controller: str, run) -> None:
+        """Use ``run`` for ``table``'s ``controller`` run under ``profile``."""
+        self._runs[self._key(profile, table, controller)] = run
 
     def get(self, profile: Profile, tables) -> dict[str, dict]:
         out = {}
         for key in tables:
-            if key not in RUN_FIELDS:
-                raise ValueError(f"tables must be among {sorted(RUN_FIELDS)}, got {key!r}")
-            k = (key,) + tuple(getattr(profile, f) for f in RUN_FIELDS[key])
-            if k not in self._runs:
-                self._runs[k] = profile_runs(profile, (key,), self.seed)[key]
-            out[key] = self._runs[k]
+            out[key] = {}
+            for controller in ("PD", "NMPC"):
+                k = self._key(profile, key, controller)
+                if k not in self._runs:
+                    run = run_chapter4 if key in CHAPTER4_TABLES else run_chapter5
+                    self._runs[k] = run(profile, controller, _USES_EKF[key], seed=self.seed)
+                out[key][controller] = self._runs[k]
         return out
+
+    @property
+    def n_runs(self) -> int:
+        return len(self._runs)
 
 
 def candidate_scores(profiles=("as_written", "as_run"), tables=FULL_STATE_TABLES, seed: int = 0,

@@ -46,7 +46,7 @@ def _leader_controller(sc: FormationScenario) -> Controller:
     if sc.leader.controller == "nmpc":
         from quadlib.control.nmpc import NMPC, NMPCController
         return NMPCController(NMPC(sc.nmpc, sc.params, sc.limits), sc.reference)
-    return CascadePD(sc.leader_gains, sc.reference, sc.dt, sc.params, sc.limits)
+    return CascadePD(sc.leader_gains, sc.reference, sc.dt, sc.params, sc.limits, derivative=sc.pd_derivative)
 
 
 def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidance) -> Controller:
@@ -55,7 +55,7 @@ def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidan
         from quadlib.control.nmpc import NMPC, NMPCController
         return NMPCController(NMPC(sc.follower_nmpc, sc.params, sc.limits), guidance)
     return PDFollowerController(FollowerPD(sc.follower_gains, sc.dt, sc.params, sc.limits, sc.follower_pd_rate,
-                                           sc.follower_feedforward_tau), guidance)
+                                           sc.follower_feedforward_tau, derivative=sc.pd_derivative), guidance)
 
 
 def run_formation(scenario: FormationScenario, progress: bool = False) -> FormationResult:
@@ -118,8 +118,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=n_steps, desc="formation run")
-    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt)).run(t, after_step=None if bar is None else
-                                                             lambda k: bar.update(1))
+    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt, sc.plant_integrator), sc.plant_integrator).run(
+        t, after_step=None if bar is None else lambda k: bar.update(1))
     if bar is not None:
         bar.close()
     for g, a in zip(guidances, fleet_agents[1:]):

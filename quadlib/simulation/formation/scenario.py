@@ -96,6 +96,10 @@ class FormationScenario:
     wind : :class:`quadlib.simulation.disturbance.Wind` acting on every agent's plant (``None``: calm air)
     mismatch : :class:`quadlib.simulation.disturbance.PlantMismatch` of every agent's plant; the controllers and
         EKFs keep the nominal ``params`` (``None``: the plant is the nominal model)
+    pd_derivative : where the D terms of the PD agents act (leader :class:`quadlib.control.pd.CascadePD`, followers
+        :class:`quadlib.formation.follower_pd.FollowerPD`): ``'error'`` (as printed) or ``'measurement'``
+        (the ``as_run`` profile)
+    plant_integrator : every agent's plant, ``'rk4'`` sub-steps or one ``'euler'`` step (4.49) per period
     """
 
     leader: AgentSpec
@@ -120,6 +124,8 @@ class FormationScenario:
     faults: Any = ()
     wind: Any = None
     mismatch: Any = None
+    pd_derivative: str = "error"
+    plant_integrator: str = "rk4"
 
     def __post_init__(self) -> None:
         if not isinstance(self.leader, AgentSpec):
@@ -190,6 +196,11 @@ class FormationScenario:
             raise ValueError(f"FormationScenario.follower_pd_rate must be one of {REFERENCE_RATES}, "
                              f"got {self.follower_pd_rate!r}")
         non_negative("FormationScenario.follower_feedforward_tau", self.follower_feedforward_tau)
+        from quadlib.control.pd import PD_DERIVATIVES
+        from quadlib.vehicle.model import PLANT_INTEGRATORS
+        for name, allowed in (("pd_derivative", PD_DERIVATIVES), ("plant_integrator", PLANT_INTEGRATORS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"FormationScenario.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if any(a.controller == "nmpc" for a in self.agents):
             from dataclasses import replace
 
@@ -283,7 +294,7 @@ class FormationScenario:
             "yaw_offsets": list(self.geometry.yaw_offsets),
             "K": self.geometry.K_array.tolist(),
             "t_final": float(self.t_final), "dt": float(self.dt), "n_steps": self.n_steps,
-            "substeps": plant_substeps(self.dt),
+            "substeps": plant_substeps(self.dt, self.plant_integrator),
             "follower_reference": self.follower_reference, "estimator": bool(self.estimator),
             "noise": settings(self.noise), "ekf": settings(self.ekf) if self.estimator else None,
             "nmpc": settings(self.nmpc) if self.leader.controller == "nmpc" else None,
@@ -302,6 +313,10 @@ class FormationScenario:
             out["wind"] = settings(self.wind)
         if self.mismatch is not None:
             out["mismatch"] = settings(self.mismatch)
+        if self.pd_derivative != "error":          # descriptions of the as-written runs are unchanged
+            out["pd_derivative"] = self.pd_derivative
+        if self.plant_integrator != "rk4":
+            out["plant_integrator"] = self.plant_integrator
         return out
 
 
