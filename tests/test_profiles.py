@@ -195,3 +195,83 @@ def test_as_run_reproduces_the_pd_altitude_cells():
     assert table["psi"]["tr5_s"] == pytest.approx(1.63, abs=0.05)
     written = P.profile_table(P.AS_WRITTEN, "table_4_5_full_state", {"PD": P.run_chapter4(P.AS_WRITTEN, "PD")})["PD"]
     assert written["z"]["error_pct"] < 1e-3
+
+
+# --- the PROFILE parameter of notebooks 02-05 and its folders ------------------------------------------------
+
+@pytest.mark.parametrize("value", ["as_planned", "AS_RUN", None, 1])
+def test_profile_parameter_is_validated(value):
+    with pytest.raises(ValueError, match=r"PROFILE must be one of \['as_run', 'as_written'\], got"):
+        P.profile_parameter(value)
+    assert P.profile_parameter("as_run") is P.AS_RUN and P.profile_parameter("as_written") is P.AS_WRITTEN
+
+
+def test_output_dirs_keep_as_written_at_the_top_and_as_run_apart(tmp_path):
+    assert P.output_dirs("as_written", tmp_path) == (tmp_path / "figures", tmp_path / "results")
+    figures, results = P.output_dirs(P.AS_RUN, tmp_path)
+    assert (figures, results) == (tmp_path / "figures" / "as_run", tmp_path / "results" / "as_run")
+    assert figures.is_dir() and results.is_dir()
+    with pytest.raises(ValueError, match="PROFILE must be one of"):
+        P.output_dirs("as_planned", tmp_path)
+
+
+def test_notebook_profile_moves_the_outputs_and_takes_the_profile_length(tmp_path):
+    from quadlib.reproduction import notebook
+    ctx = notebook.setup(False, 0, 60.0, tmp_path)
+    profile, same = P.notebook_profile("as_written", ctx)
+    assert profile is P.AS_WRITTEN and same == ctx
+    profile, run_ctx = P.notebook_profile("as_run", ctx)
+    assert run_ctx.results_dir == tmp_path / "results" / "as_run" and run_ctx.t_final == 20.0
+    quick = notebook.setup(True, 0, 6.0, tmp_path)
+    assert P.notebook_profile("as_run", quick)[1].t_final == 6.0
+
+
+# --- chapter 5 takes the switches -------------------------------------------------------------------------
+
+def _follower_climb(derivative: str, t_final: float = 30.0):
+    """Follower PD (Table 5.1 gains) holding v_ref = 0 while its altitude reference climbs at 0.1 m/s."""
+    from quadlib.formation.follower_pd import FollowerPD, FollowerPDGains
+    gains = FollowerPDGains.thesis_table_5_1()
+    pd, p, dt = FollowerPD(gains, 0.01, derivative=derivative), QuadParams(), 0.01
+    x = hover_state()
+    x[State.ZDOT] = 0.1
+    for k in range(int(t_final / dt)):
+        u = pd(x, np.zeros(3), 0.1 * k * dt, 0.1)
+        x = plant_step(x, u, dt, p)
+    return gains, 0.1 * t_final - x[State.Z]
+
+
+def test_follower_pd_d_on_measurement_leaves_the_lag_kd_over_kp_times_the_climb_rate():
+    gains, lag = _follower_climb("measurement")
+    assert lag == pytest.approx(gains.kd_z / gains.kp_z * 0.1, rel=1e-3)       # 0.0375 m: Table 5.3's 1.8758 %
+    assert abs(_follower_climb("error")[1]) < 1e-5
+    from quadlib.formation.follower_pd import FollowerPD, FollowerPDGains
+    with pytest.raises(ValueError, match="derivative must be one of"):
+        FollowerPD(FollowerPDGains.thesis_table_5_1(), 0.01, derivative="reference")
+
+
+def test_chapter5_under_as_run_flies_the_euler_plant_and_the_d_on_measurement_pds():
+    from quadlib.formation.follower_pd import FollowerPDGains
+    profile = replace(P.AS_RUN, t_final=20.0)
+    run = P.run_chapter5(profile, "PD")
+    assert run.meta["pd_derivative"] == "measurement" and run.meta["plant_integrator"] == "euler"
+    p = QuadParams()
+    for i in range(3):                                                           # (4.49) step for step, every agent
+        np.testing.assert_allclose(run.x[1:, i], run.x[:-1, i] + 0.01 * dynamics(run.x[:-1, i], run.u[:, i], p),
+                                   rtol=0, atol=1e-12)
+    g, leader = FollowerPDGains.thesis_table_5_1(), PDGains.thesis_table_4_3()
+    assert run.x_ref[-1, 0, State.Z] - run.x[-1, 0, State.Z] == pytest.approx(leader.kd_z / leader.kp_z * 0.1, rel=0.02)
+    for i in (1, 2):       # the followers' z cell of Table 5.3 (their reference: the leader's altitude)
+        assert run.x_ref[-1, i, State.Z] - run.x[-1, i, State.Z] == pytest.approx(g.kd_z / g.kp_z * 0.1, rel=0.02)
+    written = P.run_chapter5(replace(P.AS_WRITTEN, t_final=2.0), "PD")
+    assert "pd_derivative" not in written.meta and "plant_integrator" not in written.meta
+
+
+def test_table_evidence_scores_the_table_and_every_candidate_on_the_same_runs():
+    profile = replace(P.AS_RUN, t_final=6.0)
+    runs = {"PD": P.run_chapter4(profile, "PD"), "NMPC": P.run_chapter4(profile, "NMPC",
+                                                                         nmpc_settings=P.NMPCSettings(horizon=20))}
+    ev = P.table_evidence(profile, "table_4_5_full_state", runs, ablate=False)
+    assert ev["n_runs"] == 2 and "ablation" not in ev                            # nothing re-simulated
+    assert set(ev["candidates"]["error_pct"]) == set(P.ERROR_DEFINITIONS)
+    assert ev["candidates"]["error_pct"]["end_relative"]["n_cells"] == ev["score"]["n_cells"] // 2

@@ -89,3 +89,52 @@ def profiles_markdown(evidence: dict, ga_comparison: dict | None = None) -> str:
                                  f"{m['n_beating_thesis_gains']}/{len(ga_comparison['seeds'])}"]
                                 for name, m in methods.items()])]
     return "\n".join(out) + "\n"
+
+
+#: The tables whose ``scores_<table>.json`` notebooks 04 and 05 write (per profile folder).
+SCORED_TABLES = {"table_4_5_full_state": "Table 4.5 (leader, full state)", "table_4_6_ekf": "Table 4.6 (leader, EKF)",
+                 "table_5_3_follower_full_state": "Table 5.3 (follower F1, full state)",
+                 "table_5_4_follower_ekf": "Table 5.4 (follower F1, EKF)"}
+
+
+def scores_markdown(results_dir) -> str:
+    """Markdown of the ``scores_<table>.json`` the notebooks wrote under each profile's folder of
+    ``results_dir`` (the top-level ``results/``): per table the metric candidates under both profiles and the
+    ``as_run`` ablation.  A profile or table without its file is NOT EVALUATED."""
+    from pathlib import Path
+
+    from quadlib.reproduction.results import PROFILE_SUBFOLDER, profile_results_dir, read_json
+
+    def load(profile: str, table: str):
+        folder = profile_results_dir(results_dir, profile)
+        return read_json(folder, f"scores_{table}") if (Path(folder) / f"scores_{table}.json").exists() else None
+
+    out = ["## Metric candidates and the per-hypothesis ablation, from this run's simulations", "",
+           "Each candidate definition of Error (%) and T_r(5%) measured on the runs behind the tables above and "
+           "scored against the thesis's cells of that column; under `as_run` (full mode) the full-state tables "
+           "with each switch turned off alone (and each dropped switch turned on). Written by notebooks 04 and 05 "
+           "(`scores_<table>.json`)."]
+    names = list(PROFILE_SUBFOLDER)
+    for table, title in SCORED_TABLES.items():
+        data = {p: load(p, table) for p in names}
+        rows = [["(the profile's own definitions)", "both"] +
+                [_distance(d["score"]) if d else "NOT EVALUATED" for d in data.values()]]
+        for metric in ("error_pct", "tr5_s"):
+            definitions = sorted({k for d in data.values() if d for k in d["candidates"].get(metric, {})})
+            rows += [[metric, definition] + [_distance(d["candidates"][metric][definition])
+                                             if d and definition in d["candidates"].get(metric, {})
+                                             else "NOT EVALUATED" for d in data.values()]
+                     for definition in definitions]
+        out += ["", f"### Metric candidates, {title}", "",
+                markdown_table(["Metric", "Definition"] + names, rows)]
+        if table.endswith("_ekf"):
+            continue
+        ablation = (data.get("as_run") or {}).get("ablation")
+        out += ["", f"### Ablation under `as_run`, {title}", ""]
+        if not ablation:
+            out.append("NOT EVALUATED (no `as_run` full-mode run of this table)")
+            continue
+        out.append(markdown_table(["Profile", "Cells within x2", "Median |log10(ours/thesis)|"],
+                                  [[name, f"{s['n_within_factor_2']}/{s['n_cells']}", s["median_abs_log10"]]
+                                   for name, s in ablation.items()]))
+    return "\n".join(out) + "\n"

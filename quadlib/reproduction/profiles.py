@@ -31,7 +31,7 @@ from quadlib.estimation.ekf import Q_TIME_BASES, EKFSettings
 from quadlib.estimation.noise import NoiseModel
 from quadlib.reproduction.metrics import (ERROR_DEFINITIONS, SETTLING_DEFINITIONS, follower_tracking_table,
                                           tracking_table)
-from quadlib.reproduction.results import thesis_reported
+from quadlib.reproduction.results import PROFILE_SUBFOLDER, thesis_reported
 from quadlib.simulation.closed_loop import Result
 from quadlib.simulation.formation import FormationScenario, run_formation
 from quadlib.simulation.scenarios import chapter4_x0, run_chapter4_nmpc, run_chapter4_pd
@@ -178,10 +178,6 @@ def profile_parameter(PROFILE) -> Profile:  # noqa: N803 (the papermill name)
     if not isinstance(PROFILE, str) or PROFILE not in PROFILES:
         raise ValueError(f"PROFILE must be one of {sorted(PROFILES)}, got {PROFILE!r}")
     return PROFILES[PROFILE]
-
-
-#: Sub-folder of ``figures/`` and ``results/`` receiving each profile's outputs ('' = the folders themselves).
-PROFILE_SUBFOLDER = {"as_written": "", "as_run": "as_run"}
 
 
 def output_dirs(profile: Profile | str, output_root: str | Path) -> tuple[Path, Path]:
@@ -407,8 +403,8 @@ class RunCache:
         if table not in _USES_EKF:
             raise ValueError(f"tables must be among {sorted(_USES_EKF)}, got {table!r}")
         chapter = "chapter_4" if table in CHAPTER4_TABLES else "chapter_5"
-        return (chapter, controller, _USES_EKF[table]) + tuple(getattr(profile, f)
-                                                              for f in RUN_FIELDS[chapter][controller])
+        used = [f for f in RUN_FIELDS[chapter][controller] if _USES_EKF[table] or f != "ekf_q_time_basis"]
+        return (chapter, controller, _USES_EKF[table]) + tuple(getattr(profile, f) for f in used)
 
     def preset(self, profile: Profile, table: str, controller: str, run) -> None:
         """Use ``run`` for ``table``'s ``controller`` run under ``profile``."""
@@ -479,6 +475,26 @@ def length_sweep(profile: Profile | str = "as_run", lengths=(15.0, 20.0, 25.0, 3
     for t in lengths:
         p = replace(profile, t_final=float(t))
         out[f"{t:g}"] = _summary(score_profile(p, tables, cache.get(p, tables)))
+    return out
+
+
+def table_evidence(profile: Profile | str, table: str, runs: dict, seed: int = 0, ablate: bool = True) -> dict:
+    """What a notebook writes beside one of its tables (``scores_<table>.json``): the distance of the table's
+    cells to the thesis's (``score``), the distance of each metric candidate (``candidates``, measured on the
+    same ``runs`` = ``{"PD": run, "NMPC": run}``) and, for a full-state table under ``as_run``, the ``ablation``
+    (each switch turned off alone: the runs a switch changes are re-made with the Table 4.3 / 5.1 gains, the
+    others reused; ``ablate=False`` skips it, e.g. in a notebook's quick mode, whose runs are shorter than the
+    profile's).  Summaries only (no cells)."""
+    profile = get_profile(profile) if isinstance(profile, str) else profile
+    cache = RunCache(seed)
+    for controller, run in runs.items():
+        cache.preset(profile, table, controller, run)
+    out = {"profile": profile.name, "table": table,
+           "score": _summary(score_profile(profile, (table,), cache.get(profile, (table,)))),
+           "candidates": candidate_scores((profile,), (table,), cache=cache)[profile.name]}
+    if ablate and profile == AS_RUN and not _USES_EKF[table]:
+        out["ablation"] = ablation(profile, (table,), cache=cache)
+    out["n_runs"] = cache.n_runs
     return out
 
 

@@ -3,6 +3,11 @@
 Reads the thesis's values (``quadlib/data/thesis_reported.json``) and our ``results/*.json`` (written by
 notebooks 01-05), and produces flat comparison rows, PASS/FAIL claims and ``results/reproduction.md``.
 Nothing here computes a control result: every number comes from a results file some notebook wrote.
+
+Both profiles (``quadlib.reproduction.profiles``) are reported: ``as_written`` from ``results/``, ``as_run``
+from ``results/as_run/`` (:data:`quadlib.reproduction.results.PROFILE_SUBFOLDER`).  A profile whose folder holds
+none of the metric tables is NOT EVALUATED (each of its claims too), never FAIL.  Files the profiles do not
+change (:data:`SHARED_RESULTS`, the solver timing) are read from ``results/`` when a profile's folder lacks them.
 """
 from __future__ import annotations
 
@@ -11,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from quadlib.reproduction.results import fmt, markdown_table, read_json, thesis_reported, write_json, write_markdown
+from quadlib.reproduction.results import (PROFILE_SUBFOLDER, fmt, markdown_table, profile_results_dir, read_json,
+                                          thesis_reported, write_json, write_markdown)
 
 #: Tables compared cell by cell: reported.json key -> kind of table.
 GAIN_TABLES = ("table_4_3_leader_pd", "table_5_1_follower_pd")
@@ -32,6 +38,15 @@ COUNTERPARTS = {
     "table_5_4_follower_ekf": "table_5_4_follower_ekf",
     "result_figures": "figures_index",
 }
+#: Results files the profiles do not change (the NMPC solver and its timing): a profile's folder may lack them.
+SHARED_RESULTS = ("nmpc_timing",)
+#: The follower F2's tables (same axes and definitions as Tables 5.3 / 5.4, which print F1 only).
+F2_TABLES = {"table_5_3_follower_full_state": "table_5_3_follower_full_state_f2",
+             "table_5_4_follower_ekf": "table_5_4_follower_ekf_f2"}
+#: Tables whose cells the distance to the thesis is measured on (Error % and T_r; the overshoot is printed
+#: for psi only).
+DISTANCE_TABLES = METRIC_TABLES
+DISTANCE_METRICS = ("error_pct", "tr5_s")
 
 
 @dataclass(frozen=True)
@@ -169,36 +184,102 @@ def _cmp_claim(ours, claim, source, key, metric, better, worse, axes=("x", "y", 
     return Claim(claim, source, ok, ev, analysis if not ok else "")
 
 
-def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = None) -> list[Claim]:
-    """The thesis's qualitative claims, each judged from our numbers.
+def _growth_claim(ours, claim, source, full_key, ekf_key, axes, analysis=""):
+    """PASS if the NMPC's mean increase of Error (%) from ``full_key`` to ``ekf_key`` over ``axes`` (percentage
+    points) exceeds the PD's (the thesis's own cells satisfy it, as the ratio reading does; a difference stays
+    defined where a full-state error is 0)."""
+    values = {c: [(a, _metric(ours, full_key, c, a, "error_pct"), _metric(ours, ekf_key, c, a, "error_pct"))
+                  for a in axes] for c in ("PD", "NMPC")}
+    missing = [_why_not_evaluated(ours, k, c, a, "error_pct") for c, vals in values.items() for a, f, e in vals
+               for k, v in ((full_key, f), (ekf_key, e)) if v is None]
+    if missing:
+        return Claim(claim, source, None, "; ".join(missing), analysis)
+    growth = {c: sum(e - f for _, f, e in vals) / len(vals) for c, vals in values.items()}
+    ok = growth["NMPC"] > growth["PD"]
+    ev = (f"mean increase over {', '.join(axes)}: NMPC {fmt(growth['NMPC'])} vs PD {fmt(growth['PD'])} "
+          "percentage points")
+    return Claim(claim, source, ok, ev, "" if ok else analysis)
+
+
+def _transient_claims(data: dict | None, a: dict) -> list[Claim]:
+    """Section 4.6.1's claims on the start of the full-state runs (``transient_metrics.json``, notebook 04;
+    criteria: :mod:`quadlib.reproduction.transients`)."""
+    text_osc = "PD oscillates at the start on x and y while the NMPC does not (full state)"
+    text_peak = "PD's initial control peak is higher than the NMPC's (full state)"
+    out = []
+    try:
+        osc = {c: {ax: int(data[c]["oscillations"][ax]) for ax in ("x", "y")} for c in ("PD", "NMPC")}
+    except (TypeError, KeyError, ValueError):
+        out.append(Claim(text_osc, "4.6.1", None, _why_no_numbers("transient_metrics", data, "PD", "NMPC"),
+                         a.get(text_osc, "")))
+    else:
+        ok = all(osc["PD"][ax] >= 1 for ax in osc["PD"]) and not any(osc["NMPC"].values())
+        ev = "; ".join(f"{c}: {osc[c]['x']} swing(s) on x, {osc[c]['y']} on y" for c in osc)
+        out.append(Claim(text_osc, "4.6.1", ok, ev + " past the reference by > 5 % of the peak error, first 10 s",
+                         "" if ok else a.get(text_osc, "")))
+    peaks = {c: _number(_raw({"t": data}, "t", c, "control_peaks", "max")) for c in ("PD", "NMPC")}
+    if any(v is None for v in peaks.values()):
+        out.append(Claim(text_peak, "4.6.1", None, _why_no_numbers("transient_metrics", data, "PD", "NMPC"),
+                         a.get(text_peak, "")))
+    else:
+        ok = peaks["PD"] > peaks["NMPC"]
+        out.append(Claim(text_peak, "4.6.1", ok, f"largest |u - u_hover| / |u_max| in the first 2 s: PD "
+                                                 f"{fmt(peaks['PD'])} vs NMPC {fmt(peaks['NMPC'])}",
+                         "" if ok else a.get(text_peak, "")))
+    return out
+
+
+def _read_extra(results_dir: Path, name: str, shared_dir: Path | None) -> dict | None:
+    for folder in (results_dir, shared_dir):
+        if folder is not None and (Path(folder) / f"{name}.json").exists():
+            return read_results_file(folder, name)
+    return None
+
+
+def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = None,
+                    shared_dir: str | Path | None = None) -> list[Claim]:
+    """The thesis's qualitative claims, each judged from our numbers in ``results_dir``.
 
     ``analyses`` maps a claim's text to a short analysis shown when it fails (written in the report
-    notebook after looking at the numbers; never used to change a verdict).
+    notebook after looking at the numbers; never used to change a verdict).  ``shared_dir``: where the
+    :data:`SHARED_RESULTS` are read from when ``results_dir`` lacks them.  The follower claims are judged for
+    F1 (the thesis's tables) and for F2 (``*_f2.json``).
     """
+    results_dir = Path(results_dir)
     ours = load_results(results_dir)
-    extra = {}
-    for name in ("nmpc_timing", "ekf_estimation", "formation_summary"):
-        path = Path(results_dir) / f"{name}.json"
-        extra[name] = read_results_file(results_dir, name) if path.exists() else None
+    for key, name in F2_TABLES.items():
+        if (results_dir / f"{name}.json").exists():
+            ours[name] = read_results_file(results_dir, name)
+    extra = {name: _read_extra(results_dir, name, shared_dir if name in SHARED_RESULTS else None)
+             for name in ("nmpc_timing", "ekf_estimation", "formation_summary", "transient_metrics")}
     a = analyses or {}
-    comparisons = (
+    comparisons = [
         ("NMPC's tracking error beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1",
          "table_4_5_full_state", "error_pct"),
         ("NMPC's T_r(5%) beats PD's on x, y, z (full state)", "Table 4.5, 4.6.1", "table_4_5_full_state", "tr5_s"),
         ("NMPC still beats PD with the EKF (error on x, y, z)", "Table 4.6, 4.6.2", "table_4_6_ekf", "error_pct"),
-        ("Follower NMPC's tracking error beats follower PD's on x, y, z", "Table 5.3, 5.4.1",
-         "table_5_3_follower_full_state", "error_pct"),
-        ("Follower NMPC's T_r(5%) beats follower PD's on x, y, z", "Table 5.3, 5.4.1",
-         "table_5_3_follower_full_state", "tr5_s"),
-        ("Follower NMPC still beats follower PD with the EKF (error on x, y, z)", "Table 5.4, 5.4.2",
-         "table_5_4_follower_ekf", "error_pct"),
-    )
+        ("EKF-based NMPC's T_r(5%) beats EKF-based PD's on x, y, z", "Table 4.6", "table_4_6_ekf", "tr5_s"),
+    ]
+    for follower, suffix in (("F1", ""), ("F2", "_f2")):
+        tag = "" if follower == "F1" else " (F2)"
+        comparisons += [
+            (f"Follower NMPC's tracking error beats follower PD's on x, y, z{tag}", "Table 5.3, 5.4.1",
+             "table_5_3_follower_full_state" + suffix, "error_pct"),
+            (f"Follower NMPC's T_r(5%) beats follower PD's on x, y, z{tag}", "Table 5.3, 5.4.1",
+             "table_5_3_follower_full_state" + suffix, "tr5_s"),
+            (f"Follower NMPC still beats follower PD with the EKF (error on x, y, z){tag}", "Table 5.4, 5.4.2",
+             "table_5_4_follower_ekf" + suffix, "error_pct"),
+            (f"EKF-based follower NMPC's T_r(5%) beats follower PD's on x, y, z{tag}", "Table 5.4, 5.4.2",
+             "table_5_4_follower_ekf" + suffix, "tr5_s"),
+        ]
     claims = [_cmp_claim(ours, text, source, key, metric, "NMPC", "PD", analysis=a.get(text, ""))
               for text, source, key, metric in comparisons]
     # EKF-based errors exceed full-state errors, for both controllers (4.6.2, 5.4.2)
     for full_key, ekf_key, source, who in (("table_4_5_full_state", "table_4_6_ekf", "4.6.2", "leader, ch. 4"),
                                            ("table_5_3_follower_full_state", "table_5_4_follower_ekf", "5.4.2",
-                                            "follower, ch. 5")):
+                                            "follower, ch. 5"),
+                                           ("table_5_3_follower_full_state_f2", "table_5_4_follower_ekf_f2", "5.4.2",
+                                            "follower F2, ch. 5")):
         for controller in ("PD", "NMPC"):
             text = f"EKF-based errors exceed full-state errors ({controller}, {who})"
             vals = [(ax, _metric(ours, full_key, controller, ax, "error_pct"),
@@ -211,6 +292,12 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
             ok = all(e > f for _, f, e in vals)
             ev = "; ".join(f"{ax}: full {fmt(f)} vs EKF {fmt(e)}" for ax, f, e in vals)
             claims.append(Claim(text, source, ok, ev, "" if ok else a.get(text, "")))
+    for suffix, tag in (("", ""), ("_f2", " (F2)")):
+        text = f"The follower NMPC's errors grow more than the follower PD's with the EKF{tag}"
+        claims.append(_growth_claim(ours, text, "5.4.2", "table_5_3_follower_full_state" + suffix,
+                                    "table_5_4_follower_ekf" + suffix, ("x", "y", "z", "xdot", "ydot"),
+                                    a.get(text, "")))
+    claims += _transient_claims(extra["transient_metrics"], a)
     # yaw overshoot: PD none, NMPC a few per cent
     text = "PD has no yaw overshoot while NMPC's is a few per cent"
     pd_os = _metric(ours, "table_4_5_full_state", "PD", "psi", "overshoot_pct")
@@ -296,32 +383,147 @@ def claims_markdown(claims: list[Claim]) -> str:
     return markdown_table(["Claim", "Thesis", "Verdict", "Our numbers", "Analysis"], rows)
 
 
-def write_reproduction(results_dir: str | Path, choices_md: str, analyses: dict[str, str] | None = None,
-                       notes_md: str = "") -> Path:
-    """Write ``results/reproduction.md`` and ``results/reproduction.json``."""
-    rows = comparison_rows(results_dir)
-    claims = evaluate_claims(results_dir, analyses)
-    missing = missing_counterparts(results_dir)
-    write_json(results_dir, "reproduction", {
-        "rows": [{"table": r.table, "group": r.group, "item": r.item, "metric": r.metric,
-                  "thesis": r.thesis, "ours": r.ours, "ratio": r.ratio} for r in rows],
-        "claims": [{"claim": c.claim, "source": c.source, "verdict": c.verdict, "evidence": c.evidence,
-                    "analysis": c.analysis} for c in claims],
-        "missing_counterparts": missing,
-    })
+def _log_distance(row: Row) -> float | None:
+    """|log10(ours / thesis)| of a metric cell; inf where ours is 0, inf or 'never'; None where the cell
+    cannot be scored (the thesis prints 0 or '/', or ours is missing)."""
+    if not isinstance(row.thesis, (int, float)) or row.thesis == 0:
+        return None
+    mine = _number(row.ours)
+    if mine is None:
+        return None
+    return abs(math.log10(mine / row.thesis)) if math.isfinite(mine) and mine > 0 else math.inf
+
+
+def distance(rows: list[Row], tables=DISTANCE_TABLES, metrics=DISTANCE_METRICS) -> dict:
+    """Distance of our cells to the thesis's over ``tables`` x ``metrics``: ``n_cells`` scored,
+    ``n_within_factor_2``, ``median_factor`` (10 ** median |log10(ours / thesis)|; inf if most cells are
+    unscorable far) and ``n_not_evaluated`` (cells whose value is missing)."""
+    dists, missing = [], 0
+    for r in rows:
+        if r.table not in tables or r.metric not in metrics:
+            continue
+        d = _log_distance(r)
+        if d is None:
+            missing += isinstance(r.thesis, (int, float)) and r.thesis != 0
+            continue
+        dists.append(d)
+    dists.sort()
+    if dists:
+        n = len(dists)
+        median = dists[n // 2] if n % 2 else 0.5 * (dists[n // 2 - 1] + dists[n // 2])
+    else:
+        median = math.nan
+    return {"n_cells": len(dists), "n_within_factor_2": sum(d <= math.log10(2) for d in dists),
+            "median_factor": 10 ** median if math.isfinite(median) else median, "n_not_evaluated": missing}
+
+
+def profile_evaluated(results_dir: str | Path) -> bool:
+    """A profile's results folder holds at least one of the metric tables (else: NOT EVALUATED)."""
+    return any((Path(results_dir) / f"{COUNTERPARTS[k]}.json").exists() for k in METRIC_TABLES)
+
+
+def profile_report(results_dir: str | Path, analyses: dict[str, dict[str, str]] | None = None) -> dict:
+    """Per profile (``as_written``, ``as_run``): ``evaluated``, ``folder``, comparison ``rows``, ``claims`` and
+    the ``distance`` over Tables 4.5, 4.6, 5.3, 5.4 (:func:`distance`); ``results_dir`` is the top-level
+    ``results/``, ``analyses`` maps a profile name to that profile's analyses (:func:`evaluate_claims`)."""
+    unknown = set(analyses or {}) - set(PROFILE_SUBFOLDER)
+    if unknown:
+        raise ValueError(f"analyses must map profile names {sorted(PROFILE_SUBFOLDER)} to analyses, got "
+                         f"{sorted(unknown)}")
+    out = {}
+    for name in PROFILE_SUBFOLDER:
+        folder = profile_results_dir(results_dir, name)
+        rows = comparison_rows(folder)
+        out[name] = {"evaluated": profile_evaluated(folder), "folder": str(folder), "rows": rows,
+                     "claims": evaluate_claims(folder, (analyses or {}).get(name), shared_dir=results_dir),
+                     "distance": distance(rows)}
+    return out
+
+
+def verdict_counts(claims: list[Claim]) -> str:
     n_pass = sum(c.passed is True for c in claims)
     n_fail = sum(c.passed is False for c in claims)
-    text = "\n\n".join([
+    return f"{n_pass} pass, {n_fail} fail, {len(claims) - n_pass - n_fail} not evaluated"
+
+
+def distance_text(d: dict, evaluated: bool) -> str:
+    if not evaluated:
+        return "NOT EVALUATED"
+    return (f"{d['n_within_factor_2']} of {d['n_cells']} cells within a factor 2, median factor "
+            f"{fmt(d['median_factor'], 2)}")
+
+
+def side_by_side_markdown(report: dict) -> str:
+    """Every cell of Tables 4.3, 4.5, 4.6, 5.1, 5.3, 5.4: the thesis, then ours and the ratio per profile."""
+    names = list(report)
+    base = report[names[0]]["rows"]
+    header = ["Table", "Controller / axis", "Item", "Metric", "Thesis"]
+    for n in names:
+        header += [n, f"{n} / thesis"]
+    body = []
+    for i, r in enumerate(base):
+        row = [r.table, r.group, r.item, r.metric, r.thesis]
+        for n in names:
+            other = report[n]["rows"][i]
+            row += [other.ours, other.ratio] if report[n]["evaluated"] else ["NOT EVALUATED", None]
+        body.append(row)
+    return markdown_table(header, body)
+
+
+def claims_side_by_side_markdown(report: dict) -> str:
+    """Every claim's verdict under each profile."""
+    names = list(report)
+    claims = [c.claim for c in report[names[0]]["claims"]]
+    by_profile = {n: {c.claim: c for c in report[n]["claims"]} for n in names}
+    rows = [[text, by_profile[names[0]][text].source] + [by_profile[n][text].verdict if text in by_profile[n]
+                                                          else "NOT EVALUATED" for n in names] for text in claims]
+    return markdown_table(["Claim", "Thesis"] + names, rows)
+
+
+def write_reproduction(results_dir: str | Path, choices_md: str, analyses: dict[str, dict[str, str]] | None = None,
+                       notes_md: str = "", profiles_md: str = "") -> Path:
+    """Write ``results/reproduction.md`` and ``results/reproduction.json``: both profiles side by side
+    (distance, claims, every cell), then each profile's claims with their evidence; ``profiles_md`` (the
+    hypotheses, metric candidates and ablation, :mod:`quadlib.reproduction.profile_report`) after them."""
+    report = profile_report(results_dir, analyses)
+    written = report["as_written"]
+    missing = missing_counterparts(results_dir)
+    write_json(results_dir, "reproduction", {
+        "rows": [_row_json(r) for r in written["rows"]],
+        "claims": [_claim_json(c) for c in written["claims"]],
+        "missing_counterparts": missing,
+        "profiles": {name: {"evaluated": p["evaluated"], "distance": p["distance"],
+                            "claims": [_claim_json(c) for c in p["claims"]],
+                            "rows": [_row_json(r) for r in p["rows"]]} for name, p in report.items()},
+    })
+    summary = markdown_table(
+        ["Profile", "Folder", "Cells of Tables 4.5, 4.6, 5.3, 5.4 (Error %, T_r)", "Claims"],
+        [[name, "results/" + PROFILE_SUBFOLDER[name], distance_text(p["distance"], p["evaluated"]),
+          verdict_counts(p["claims"]) if p["evaluated"] else "NOT EVALUATED"] for name, p in report.items()])
+    parts = [
         "# Reproduction report: the thesis beside quadlib",
-        "Generated by `notebooks/06_reproduction_report.ipynb` from `results/*.json`; every 'Ours' number "
-        "comes from running the code (`make reproduce`).",
-        f"## Claims: {n_pass} pass, {n_fail} fail, {len(claims) - n_pass - n_fail} not evaluated",
-        claims_markdown(claims),
-        "## Every table cell",
-        rows_markdown(rows),
-        "## What the thesis leaves unspecified, and our choices",
-        choices_md,
-        notes_md,
-        ("## Missing counterparts\n\n" + ", ".join(missing)) if missing else "",
-    ])
-    return write_markdown(results_dir, "reproduction", text)
+        "Generated by `notebooks/06_reproduction_report.ipynb` from `results/*.json` (profile `as_written`) and "
+        "`results/as_run/*.json` (profile `as_run`); every 'Ours' number comes from running the code "
+        "(`make reproduce`). A profile whose tables are missing is NOT EVALUATED, never FAIL.",
+        "## Both profiles at a glance", summary,
+        "## Claims under both profiles", claims_side_by_side_markdown(report),
+    ]
+    for name, p in report.items():
+        title = f"## Claims, profile `{name}`: " + (verdict_counts(p["claims"]) if p["evaluated"] else
+                                                     "NOT EVALUATED (its results folder holds no tables; run "
+                                                     f"notebooks 02-05 with PROFILE = '{name}')")
+        parts += [title, claims_markdown(p["claims"])]
+    parts += ["## Every table cell under both profiles", side_by_side_markdown(report),
+              "## What the thesis leaves unspecified, and our choices", choices_md, profiles_md, notes_md,
+              ("## Missing counterparts\n\n" + ", ".join(missing)) if missing else ""]
+    return write_markdown(results_dir, "reproduction", "\n\n".join(part for part in parts if part))
+
+
+def _row_json(r: Row) -> dict:
+    return {"table": r.table, "group": r.group, "item": r.item, "metric": r.metric, "thesis": r.thesis,
+            "ours": r.ours, "ratio": r.ratio}
+
+
+def _claim_json(c: Claim) -> dict:
+    return {"claim": c.claim, "source": c.source, "verdict": c.verdict, "evidence": c.evidence,
+            "analysis": c.analysis}

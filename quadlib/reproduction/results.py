@@ -13,6 +13,16 @@ from quadlib.core.paths import THESIS_REPORTED
 SIGNIFICANT_DIGITS = 10
 #: Results files holding wall-clock measurements: the only ones not byte-identical across reruns.
 TIMING_RESULTS = ("nmpc_timing.json", "bench.json")
+#: The profiles (``quadlib.reproduction.profiles``), in the order the report shows them, and the sub-folder of
+#: ``figures/`` and ``results/`` receiving each one's outputs ('' = the folders themselves).
+PROFILE_SUBFOLDER = {"as_written": "", "as_run": "as_run"}
+
+
+def profile_results_dir(results_dir: str | Path, profile: str) -> Path:
+    """Where ``profile``'s tables are under the top-level ``results_dir`` (``results/`` or ``results/as_run/``)."""
+    if profile not in PROFILE_SUBFOLDER:
+        raise ValueError(f"profile must be one of {sorted(PROFILE_SUBFOLDER)}, got {profile!r}")
+    return Path(results_dir) / PROFILE_SUBFOLDER[profile]
 
 
 def _round(obj: Any) -> Any:
