@@ -269,7 +269,8 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
              "table_5_3_follower_full_state" + suffix, "tr5_s"),
             (f"Follower NMPC still beats follower PD with the EKF (error on x, y, z){tag}", "Table 5.4, 5.4.2",
              "table_5_4_follower_ekf" + suffix, "error_pct"),
-            (f"EKF-based follower NMPC's T_r(5%) beats follower PD's on x, y, z{tag}", "Table 5.4, 5.4.2",
+            (f"EKF-based follower NMPC's T_r(5%) beats follower PD's on x, y, z{tag}",
+             "Table 5.4, 5.4.2 (its own y cells: PD 2.43 s, NMPC 2.90 s)",
              "table_5_4_follower_ekf" + suffix, "tr5_s"),
         ]
     claims = [_cmp_claim(ours, text, source, key, metric, "NMPC", "PD", analysis=a.get(text, ""))
