@@ -9,8 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadlib.control.nmpc import Q_TABLE_4_4
+from quadlib.control.nmpc import Q_TABLE_4_4, NMPCSettings
 from quadlib.control.pd import PD_DT
+from quadlib.estimation.ekf import EKFSettings
 from quadlib.estimation.noise import NoiseModel
 from quadlib.reproduction.metrics import ANGLE_SCALE, DEFAULT_WINDOW_S, SETTLING_THRESHOLD
 from quadlib.simulation.scenarios import T_FINAL_DEFAULT
@@ -30,6 +31,7 @@ class Choice:
 
 def all_choices() -> list[Choice]:
     yaw, ga, lim, par, noise = YawSquareWave(), GAConfig(), InputLimits(), QuadParams(), NoiseModel()
+    nmpc, gate = NMPCSettings(), EKFSettings(dt=PD_DT).innovation_gate_sigma
     out = [
         Choice("Simulation length", "not stated",
                f"{T_FINAL_DEFAULT:g} s", "about one turn of the helix (2 pi / 0.1 = 62.8 s); a notebook parameter"),
@@ -104,6 +106,26 @@ def all_choices() -> list[Choice]:
                "a finite difference of the noisy EKF velocity makes the moments chatter and the followers fall"),
         Choice("Chapter-5 gains", "Tables 4.3 and 5.1", "our own GA results (notebooks 02 and 05)",
                "the reproduction re-runs the tuning; the thesis's gains are scored under the same cost"),
+        Choice("Attitude part of the NMPC references", "R_X(k) of (4.38) and (5.64) give positions, velocities "
+               "and yaw; roll, pitch and body rates not discussed",
+               "leader: the helix's flat-output roll, pitch and p, q (the attitude that flies it); followers: "
+               "phi = theta = p = q = 0",
+               "the leader's reference is a known trajectory, the followers' is built online from velocities "
+               "(5.63)-(5.64) only; kept as is (not made consistent): the text decides neither, and either "
+               "choice changes every chapter-5 NMPC run"),
+        Choice("Followers' altitude reference", "not defined (the V of (5.6)-(5.7) is planar)",
+               "the leader's altitude and climb rate (its NMPC prediction for NMPC followers)",
+               "the followers fly at the leader's altitude; `quadlib.formation.references`"),
+        Choice("Yaw D term of (4.12)", "k_D de_psi/dt", "k_D (-psi'), psi' the Euler yaw rate (3.19), in both "
+               "profiles", "psi_ref is piecewise constant: equal to de_psi/dt between steps, without the "
+               "impulse of a step (derivative kick); `quadlib.control.pd`"),
+        Choice("NMPC solver", "IPOPT through CasADi", f"'{nmpc.backend}' in the notebooks (one Gauss-Newton SQP "
+               "iteration per period, warm-started); IPOPT in the benchmarks",
+               "the same NLP, far faster; the difference it makes to Table 4.5's NMPC column is measured "
+               "(notebook 04 under as_run: results/as_run/backend_difference.json, shown in the report)"),
+        Choice("EKF innovation gate", "none", f"a measurement whose innovation exceeds {gate:g} sigma on any "
+               "component is rejected", "guards the filter against sensor spikes (the fault study of notebook "
+               "04); it rejects nothing in the thesis's runs (ekf_rejected_gate = 0 in results/ekf_estimation.json)"),
     ]
     return out
 

@@ -138,3 +138,29 @@ def scores_markdown(results_dir) -> str:
                                   [[name, f"{s['n_within_factor_2']}/{s['n_cells']}", s["median_abs_log10"]]
                                    for name, s in ablation.items()]))
     return "\n".join(out) + "\n"
+
+
+def backend_markdown(results_dir) -> str:
+    """Markdown of ``results/as_run/backend_difference.json`` (notebook 04 under ``as_run``): Table 4.5's NMPC
+    column with the notebooks' backend and with IPOPT, and their ratio; NOT EVALUATED without the file."""
+    from pathlib import Path
+
+    from quadlib.reproduction.results import profile_results_dir, read_json
+
+    folder = profile_results_dir(results_dir, "as_run")
+    out = ["## The NMPC solver: the notebooks' backend against the thesis's IPOPT", ""]
+    if not (Path(folder) / "backend_difference.json").exists():
+        return "\n".join(out + ["NOT EVALUATED (notebook 04 has not run under `as_run`)"]) + "\n"
+    data = read_json(folder, "backend_difference")
+    ours, ipopt = data["compared"]
+    rows = []
+    for axis in ("x", "y", "z", "psi"):
+        for metric in ("error_pct", "tr5_s"):
+            a, b = data["columns"][ours][axis][metric], data["columns"][ipopt][axis][metric]
+            ratio = a / b if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b else None
+            rows.append([axis, metric, a, b, ratio])
+    out += [f"Table 4.5, NMPC column, profile `as_run`; the two closed loops differ by at most "
+            f"{fmt(data['max_abs_position_difference_m'], 6)} m in position (IPOPT failures: "
+            f"{data['ipopt_failures']}).", "",
+            markdown_table(["Axis", "Metric", ours, ipopt, f"{ours} / {ipopt}"], rows)]
+    return "\n".join(out) + "\n"
