@@ -9,6 +9,7 @@ import pytest
 
 from quadlib.control.pd import CascadePD, PDGains
 from quadlib.estimation.ekf import EKF, EKFSettings, exact_continuous_jacobian
+from quadlib.reproduction import profile_evidence as E
 from quadlib.reproduction import profiles as P
 from quadlib.reproduction.results import thesis_reported
 from quadlib.simulation.closed_loop import run_closed_loop
@@ -176,12 +177,12 @@ def test_score_cells_counts_factor_2_and_median_log_distance():
     ours = {"table_4_5_full_state": {c: {a: {m: (v * 1.5 if a != "x" else v * 3.0) if v is not None else None
                                              for m, v in cells.items()} for a, cells in axes.items()}
                                      for c, axes in thesis.items()}}
-    score = P.score_cells(ours, ("table_4_5_full_state",))
+    score = E.score_cells(ours, ("table_4_5_full_state",))
     assert score["n_cells"] == 16
     assert score["n_within_factor_2"] == 12                                      # x (4 cells) is 3x off
     assert score["median_abs_log10"] == pytest.approx(math.log10(1.5))
     ours["table_4_5_full_state"]["PD"]["z"]["error_pct"] = 0.0                    # zero: infinitely far
-    cell = [c for c in P.score_cells(ours, ("table_4_5_full_state",))["cells"]
+    cell = [c for c in E.score_cells(ours, ("table_4_5_full_state",))["cells"]
             if c["controller"] == "PD" and c["axis"] == "z" and c["metric"] == "error_pct"][0]
     assert cell["abs_log10"] == math.inf
 
@@ -271,7 +272,7 @@ def test_table_evidence_scores_the_table_and_every_candidate_on_the_same_runs():
     profile = replace(P.AS_RUN, t_final=6.0)
     runs = {"PD": P.run_chapter4(profile, "PD"), "NMPC": P.run_chapter4(profile, "NMPC",
                                                                          nmpc_settings=P.NMPCSettings(horizon=20))}
-    ev = P.table_evidence(profile, "table_4_5_full_state", runs, ablate=False)
+    ev = E.table_evidence(profile, "table_4_5_full_state", runs, ablate=False)
     assert ev["n_runs"] == 2 and "ablation" not in ev                            # nothing re-simulated
     assert set(ev["candidates"]["error_pct"]) == set(P.ERROR_DEFINITIONS)
     assert ev["candidates"]["error_pct"]["end_relative"]["n_cells"] == ev["score"]["n_cells"] // 2

@@ -1,6 +1,6 @@
 """The two profiles side by side, as Markdown for the report notebook and ``results/profiles.md``.
 
-Reads what :func:`quadlib.reproduction.profiles.write_evidence` computed (``results/profile_evidence.json``:
+Reads what :func:`quadlib.reproduction.profile_evidence.write_evidence` computed (``results/profile_evidence.json``:
 every chapter-4/5 run under both profiles, the metric candidates, the ablation) and what
 ``python -m quadlib bench ga`` computed (``results/ga_comparison.json``).  Both take minutes to an hour of
 closed-loop runs, so the report renders the committed files instead of recomputing them; the commands above
