@@ -16,3 +16,15 @@ def test_readme_states_the_two_commands_first():
     text = (REPO_ROOT / "README.md").read_text()
     first_code = re.search(r"```bash\n(.*?)```", text, re.S).group(1)
     assert "make reproduce" in first_code and "make test" in first_code
+
+
+def test_readme_glance_matches_the_results():
+    from quadlib.core.paths import RESULTS_DIR
+    from quadlib.reproduction.profile_report import glance_markdown
+
+    text = (REPO_ROOT / "README.md").read_text()
+    block = re.search(r"<!-- glance:start -->\n(.*?)\n<!-- glance:end -->", text, re.S)
+    assert block, "README has no 'results at a glance' block"
+    assert block.group(1).strip() == glance_markdown(RESULTS_DIR).strip(), (
+        "README's results-at-a-glance block is out of date; paste "
+        "quadlib.reproduction.profile_report.glance_markdown(RESULTS_DIR) into it")

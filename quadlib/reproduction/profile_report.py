@@ -164,3 +164,34 @@ def backend_markdown(results_dir) -> str:
             f"{data['ipopt_failures']}).", "",
             markdown_table(["Axis", "Metric", ours, ipopt, f"{ours} / {ipopt}"], rows)]
     return "\n".join(out) + "\n"
+
+
+def glance_markdown(results_dir) -> str:
+    """The README's "results at a glance" table: per profile the cells of Tables 4.5, 4.6, 5.3, 5.4 within a
+    factor 2 of the thesis, the median factor and the claims passed (from the tables in ``results_dir`` and
+    ``results_dir/as_run``, :func:`quadlib.reproduction.report.profile_report`), and the distance of the
+    full-state Tables 4.5 + 5.3 with the thesis's own gains under both profiles (``profile_evidence.json``)."""
+    from pathlib import Path
+
+    from quadlib.reproduction import report
+    from quadlib.reproduction.results import PROFILE_SUBFOLDER, read_json
+
+    rows = []
+    for name, p in report.profile_report(results_dir).items():
+        d, claims = p["distance"], p["claims"]
+        if not p["evaluated"]:
+            rows.append([name, "NOT EVALUATED", "NOT EVALUATED", "NOT EVALUATED"])
+            continue
+        rows.append([name, f"{d['n_within_factor_2']} of {d['n_cells']}", fmt(d["median_factor"], 2),
+                     f"{sum(c.passed is True for c in claims)} of {len(claims)} "
+                     f"({sum(c.passed is False for c in claims)} fail)"])
+    out = [markdown_table(["Profile", "Cells within a factor 2 (Tables 4.5, 4.6, 5.3, 5.4)", "Median factor",
+                           "Claims passed"], rows)]
+    if (Path(results_dir) / "profile_evidence.json").exists():
+        scores = read_json(results_dir, "profile_evidence")["groups"]["tables_4_5_and_5_3"]["scores"]
+        out += ["", "With the thesis's own gains (Tables 4.3, 5.1) under both profiles, the 44 full-state cells of "
+                    "Tables 4.5 + 5.3 (`results/profile_evidence.json`): " +
+                    "; ".join(f"`{name}` {scores[name]['n_within_factor_2']} within a factor 2, median factor "
+                              f"{fmt(10 ** scores[name]['median_abs_log10'], 2)}" for name in PROFILE_SUBFOLDER
+                              if name in scores) + "."]
+    return "\n".join(out)

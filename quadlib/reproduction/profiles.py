@@ -118,12 +118,14 @@ SWITCHES = (
            "Table 4.5 prints z Error 1.0992 % (leader) and Table 5.3 1.8758 % (followers) on the ramp z_ref = 0.1 t; "
            "a D term on the error derivative leaves no lag on a ramp, a D term on -z' leaves "
            "e_z = k_D/k_P z'_ref: 2.5949/11.8091 x 0.1 = 0.02197 m, 1.099 % of z_ref(20 s) = 2 m "
-           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %)",
-           "supported by Table 4.5 (and the followers' z cell, analytically); not by the noise-dependent Table 4.6"),
+           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %).  The followers' attitude D terms stay on "
+           "the error rate: on -phi', -theta' their cascade is unstable with the Table 5.1 gains (they fall)",
+           "supported by Table 4.5 and by the followers' simulated z cell of Table 5.3 (1.8957 % against "
+           "1.8758 %); not by the noise-dependent Table 4.6"),
     Switch("euler_plant", {"plant_integrator": "euler"},
            "(4.49): 'X(k) = f(X(k-1), U(k-1)) is the real state coming from the system at each iteration', "
            "f the explicit Euler model (4.47)",
-           "kept on the text's evidence: it helps on Table 4.5 (noise-free), not on Table 4.6"),
+           "kept on the text's evidence: it helps on the noise-free Tables 4.5 and 5.3, not on Table 4.6"),
     Switch("simulation_length_20s", {"t_final": 20.0},
            "every T_r(5%) of Tables 4.5, 4.6, 5.3, 5.4 is below 12 s (largest 11.82 s), and the z cells above "
            "match the lag relative to z_ref at t = 20 s (2 m); the figures' time axes are not in the text we have",
