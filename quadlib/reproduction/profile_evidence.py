@@ -18,8 +18,7 @@ from quadlib.reproduction.profiles import (_USES_EKF, AS_RUN, AS_WRITTEN, CHAPTE
                                            CHAPTER5_TABLES, DROPPED_SWITCHES, FULL_STATE_TABLES, PROFILES,
                                            SCORED_METRICS, SWITCHES, Profile, describe, follower_lag_pct,
                                            get_profile, inferred_w2, profile_runs, profile_table, run_chapter4,
-                                           run_chapter5,
-                                           with_switch, without_switch)
+                                           run_chapter5, with_switch, without_switch)
 from quadlib.reproduction.results import thesis_reported
 
 
