@@ -147,3 +147,22 @@ def test_interrupted_reproduce_leaves_previous_results_intact(tmp_path, monkeypa
     pipeline.reproduce(quick=True, only=["01"], output_root=tmp_path, reports_dir=tmp_path / "reports", verbose=False)
     assert previous.read_text() == '{"new": true}\n'
     assert not list((tmp_path / "reports").glob(".staging*"))
+
+
+PROFILE_NOTEBOOKS = ("02_ga_pd", "03_nmpc", "04_ekf", "05_formation")
+
+
+def test_notebooks_02_to_05_declare_the_profile_parameter():
+    import papermill
+    for name in PROFILE_NOTEBOOKS:
+        params = papermill.inspect_notebook(str(NOTEBOOKS_DIR / f"{name}.ipynb"))
+        assert params["PROFILE"]["default"] == '"as_written"', name
+
+
+def test_an_unknown_profile_stops_the_notebook_naming_profile(tmp_path):
+    from quadlib.reproduction.pipeline import NotebookExecutionError
+    with pytest.raises(NotebookExecutionError, match=r"notebook 03_nmpc: cell \d+ .*PROFILE must be one of "
+                                                     r"\['as_run', 'as_written'\], got 'as_planned'"):
+        execute_notebook("03_nmpc", {"QUICK": True, "PROFILE": "as_planned", "OUTPUT_ROOT": str(tmp_path)},
+                         tmp_path, timeout=120)
+    assert not (tmp_path / "results" / "as_planned").exists()
