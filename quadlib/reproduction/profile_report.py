@@ -23,7 +23,7 @@ GROUP_TITLES = {
 def _distance(score: dict) -> str:
     median = score["median_abs_log10"]
     median = f"{median:.3f}" if isinstance(median, (int, float)) else str(median)  # e.g. 'never settles'
-    return f"{score['n_within_factor_2']}/{score['n_cells']} within x2, median \\|log10\\| {median}"
+    return f"{score['n_within_factor_2']}/{score['n_cells']} within x2, median |log10| {median}"   # escaped by the table
 
 
 def profiles_markdown(evidence: dict, ga_comparison: dict | None = None) -> str:
@@ -160,7 +160,7 @@ def backend_markdown(results_dir) -> str:
             ratio = a / b if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b else None
             rows.append([axis, metric, a, b, ratio])
     out += [f"Table 4.5, NMPC column, profile `as_run`; the two closed loops differ by at most "
-            f"{fmt(data['max_abs_position_difference_m'], 6)} m in position (IPOPT failures: "
+            f"{data['max_abs_position_difference_m']:.3g} m in position (IPOPT failures: "
             f"{data['ipopt_failures']}).", "",
             markdown_table(["Axis", "Metric", ours, ipopt, f"{ours} / {ipopt}"], rows)]
     return "\n".join(out) + "\n"
