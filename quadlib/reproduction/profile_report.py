@@ -182,7 +182,7 @@ def glance_markdown(results_dir) -> str:
         if not p["evaluated"]:
             rows.append([name, "NOT EVALUATED", "NOT EVALUATED", "NOT EVALUATED"])
             continue
-        rows.append([name, f"{d['n_within_factor_2']} of {d['n_cells']}", fmt(d["median_factor"], 2),
+        rows.append([name, f"{d['n_within_factor_2']} of {d['n_cells']}", report.factor_text(d["median_factor"]),
                      f"{sum(c.passed is True for c in claims)} of {len(claims)} "
                      f"({sum(c.passed is False for c in claims)} fail)"])
     out = [markdown_table(["Profile", "Cells within a factor 2 (Tables 4.5, 4.6, 5.3, 5.4)", "Median factor",

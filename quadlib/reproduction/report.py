@@ -12,6 +12,7 @@ change (:data:`SHARED_RESULTS`, the solver timing) are read from ``results/`` wh
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -217,7 +218,8 @@ def _transient_claims(data: dict | None, a: dict) -> list[Claim]:
         ev = "; ".join(f"{c}: {osc[c]['x']} swing(s) on x, {osc[c]['y']} on y" for c in osc)
         out.append(Claim(text_osc, "4.6.1", ok, ev + " past the reference by > 5 % of the peak error, first 10 s",
                          "" if ok else a.get(text_osc, "")))
-    peaks = {c: _number(_raw({"t": data}, "t", c, "control_peaks", "max")) for c in ("PD", "NMPC")}
+    peaks = {c: _number(_raw({"transient_metrics": data or {}}, "transient_metrics", c, "control_peaks", "max"))
+             for c in ("PD", "NMPC")}
     if any(v is None for v in peaks.values()):
         out.append(Claim(text_peak, "4.6.1", None, _why_no_numbers("transient_metrics", data, "PD", "NMPC"),
                          a.get(text_peak, "")))
@@ -247,7 +249,7 @@ def evaluate_claims(results_dir: str | Path, analyses: dict[str, str] | None = N
     """
     results_dir = Path(results_dir)
     ours = load_results(results_dir)
-    for key, name in F2_TABLES.items():
+    for name in F2_TABLES.values():
         if (results_dir / f"{name}.json").exists():
             ours[name] = read_results_file(results_dir, name)
     extra = {name: _read_extra(results_dir, name, shared_dir if name in SHARED_RESULTS else None)
@@ -408,12 +410,7 @@ def distance(rows: list[Row], tables=DISTANCE_TABLES, metrics=DISTANCE_METRICS) 
             missing += isinstance(r.thesis, (int, float)) and r.thesis != 0
             continue
         dists.append(d)
-    dists.sort()
-    if dists:
-        n = len(dists)
-        median = dists[n // 2] if n % 2 else 0.5 * (dists[n // 2 - 1] + dists[n // 2])
-    else:
-        median = math.nan
+    median = statistics.median(dists) if dists else math.nan
     return {"n_cells": len(dists), "n_within_factor_2": sum(d <= math.log10(2) for d in dists),
             "median_factor": 10 ** median if math.isfinite(median) else median, "n_not_evaluated": missing}
 
@@ -451,7 +448,12 @@ def distance_text(d: dict, evaluated: bool) -> str:
     if not evaluated:
         return "NOT EVALUATED"
     return (f"{d['n_within_factor_2']} of {d['n_cells']} cells within a factor 2, median factor "
-            f"{fmt(d['median_factor'], 2)}")
+            f"{factor_text(d['median_factor'])}")
+
+
+def factor_text(factor: float) -> str:
+    """A median factor for people: two decimals, 'inf' when most cells are infinitely far (0 or 'never')."""
+    return f"{factor:.2f}" if math.isfinite(factor) else str(factor)
 
 
 def side_by_side_markdown(report: dict) -> str:
