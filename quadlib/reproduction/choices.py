@@ -104,8 +104,11 @@ def all_choices() -> list[Choice]:
         Choice("Follower PD attitude-reference rate", "d e_phi/dt of (5.34), not specified",
                "exact derivative of (5.32)-(5.33) through the model (3.10), 0.1 s low-pass on v_ref",
                "a finite difference of the noisy EKF velocity makes the moments chatter and the followers fall"),
-        Choice("Chapter-5 gains", "Tables 4.3 and 5.1", "our own GA results (notebooks 02 and 05)",
-               "the reproduction re-runs the tuning; the thesis's gains are scored under the same cost"),
+        Choice("Chapter-5 gains", "Tables 4.3 and 5.1", "as_written: our own GA results (notebooks 02 and 05); "
+               "as_run: the thesis's Tables 4.3 and 5.1, not re-tuned",
+               "as_written re-runs the tuning (the thesis's gains are scored under the same cost); as_run "
+               "reconstructs the thesis's runs, which flew its printed gains, and re-tuning is the slowest part of "
+               "the reproduction (notebook 02 scores both gain sets under the as_run cost)"),
         Choice("Attitude part of the NMPC references", "R_X(k) of (4.38) and (5.64) give positions, velocities "
                "and yaw; roll, pitch and body rates not discussed",
                "leader: the helix's flat-output roll, pitch and p, q (the attitude that flies it); followers: "
