@@ -3,34 +3,35 @@
 
 A :class:`Profile` is ONE frozen settings object holding every switch.  Each ``as_run`` switch is a hypothesis
 with its evidence from the thesis (:data:`SWITCHES`; tested and not adopted: :data:`DROPPED_SWITCHES`);
-:func:`score_profile` measures how close a profile's tables come to the thesis's cells, :func:`candidate_scores`
-scores each candidate metric definition, :func:`ablation` turns each switch off alone, and :func:`evidence`
-gathers it all (``results/profile_evidence.json``).  The runs use the
+:mod:`quadlib.reproduction.profile_evidence` measures how close a profile's tables come to the thesis's cells,
+scores each candidate metric definition, turns each switch off alone and gathers it all
+(``results/profile_evidence.json``).  The runs use the
 Table 4.3 gains under both profiles, so that the profile, not the tuning, is what differs.
 
-The chapter-5 formation takes the profile's length, EKF tuning and metric definitions, but not yet its PD
-derivative and plant integrator (:data:`CHAPTER5_NOT_WIRED`: ``quadlib.simulation.formation`` and the
-followers' PD have no such option yet); :func:`follower_lag_pct` gives the analytic check of the followers' z
-cell meanwhile.
+The chapter-5 formation takes every switch too (length, EKF tuning, metric definitions, the PD derivative of
+the leader's and the followers' PDs, the plant integrator); :func:`follower_lag_pct` gives the analytic check
+of the followers' z cell.
+
+The notebooks 02-05 take a papermill parameter ``PROFILE``: :func:`notebook_profile` validates it and puts
+the notebook's figures and tables in the profile's folders (:func:`output_dirs`: the repository's
+``figures/`` and ``results/`` for ``as_written``, ``figures/as_run/`` and ``results/as_run/`` for ``as_run``).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
-import numpy as np
-
-from quadlib.control.nmpc import NMPC, NMPCController, NMPCSettings
-from quadlib.control.pd import PD_DERIVATIVES, PD_DT, CascadePD, PDGains
+from quadlib.control.nmpc import NMPCSettings
+from quadlib.control.pd import PD_DERIVATIVES, PD_DT, PDGains
 from quadlib.core.validate import finite_scalar, positive
-from quadlib.estimation.ekf import EKF, Q_TIME_BASES, EKFSettings
+from quadlib.estimation.ekf import Q_TIME_BASES, EKFSettings
 from quadlib.estimation.noise import NoiseModel
 from quadlib.reproduction.metrics import (ERROR_DEFINITIONS, SETTLING_DEFINITIONS, follower_tracking_table,
                                           tracking_table)
-from quadlib.reproduction.results import thesis_reported
-from quadlib.simulation.closed_loop import Result, run_closed_loop
+from quadlib.reproduction.results import PROFILE_SUBFOLDER
+from quadlib.simulation.closed_loop import Result
 from quadlib.simulation.formation import FormationScenario, run_formation
-from quadlib.simulation.scenarios import chapter4_x0
+from quadlib.simulation.scenarios import chapter4_x0, run_chapter4_nmpc, run_chapter4_pd
 from quadlib.tuning.ga import THRUST_COSTS, GAConfig, infer_w2
 from quadlib.vehicle.model import PLANT_INTEGRATORS
 from quadlib.vehicle.params import InputLimits, QuadParams
@@ -46,8 +47,8 @@ _USES_EKF = {"table_4_5_full_state": False, "table_4_6_ekf": True,
              "table_5_3_follower_full_state": False, "table_5_4_follower_ekf": True}
 #: The full-state tables (the 44 cells that do not depend on the unknown injected noise): scored by default.
 FULL_STATE_TABLES = ("table_4_5_full_state", "table_5_3_follower_full_state")
-#: Profile fields the chapter-5 formation does not take yet (its runs keep the as_written values).
-CHAPTER5_NOT_WIRED = ("pd_derivative", "plant_integrator")
+#: Profile fields the chapter-5 formation does not take (none since the formation engine takes them all).
+CHAPTER5_NOT_WIRED = ()
 #: The scored metric columns (Overshoot is left out: the thesis prints it for psi only).
 SCORED_METRICS = ("error_pct", "tr5_s")
 
@@ -117,12 +118,14 @@ SWITCHES = (
            "Table 4.5 prints z Error 1.0992 % (leader) and Table 5.3 1.8758 % (followers) on the ramp z_ref = 0.1 t; "
            "a D term on the error derivative leaves no lag on a ramp, a D term on -z' leaves "
            "e_z = k_D/k_P z'_ref: 2.5949/11.8091 x 0.1 = 0.02197 m, 1.099 % of z_ref(20 s) = 2 m "
-           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %)",
-           "supported by Table 4.5 (and the followers' z cell, analytically); not by the noise-dependent Table 4.6"),
+           "(followers, Table 5.1: 2.8205/7.5220 x 0.1 / 2 = 1.875 %).  The followers' attitude D terms stay on "
+           "the error rate: on -phi', -theta' their cascade is unstable with the Table 5.1 gains (they fall)",
+           "supported by Table 4.5 and by the followers' simulated z cell of Table 5.3 (1.8957 % against "
+           "1.8758 %); not by the noise-dependent Table 4.6"),
     Switch("euler_plant", {"plant_integrator": "euler"},
            "(4.49): 'X(k) = f(X(k-1), U(k-1)) is the real state coming from the system at each iteration', "
            "f the explicit Euler model (4.47)",
-           "kept on the text's evidence: it helps on Table 4.5 (noise-free), not on Table 4.6"),
+           "kept on the text's evidence: it helps on the noise-free Tables 4.5 and 5.3, not on Table 4.6"),
     Switch("simulation_length_20s", {"t_final": 20.0},
            "every T_r(5%) of Tables 4.5, 4.6, 5.3, 5.4 is below 12 s (largest 11.82 s), and the z cells above "
            "match the lag relative to z_ref at t = 20 s (2 m); the figures' time axes are not in the text we have",
@@ -166,6 +169,62 @@ def get_profile(name: str) -> Profile:
     if name not in PROFILES:
         raise ValueError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
     return PROFILES[name]
+
+
+def profile_parameter(PROFILE) -> Profile:  # noqa: N803 (the papermill name)
+    """The profile a notebook's ``PROFILE`` parameter names; ``ValueError`` naming ``PROFILE``, its value and
+    the allowed values otherwise."""
+    if not isinstance(PROFILE, str) or PROFILE not in PROFILES:
+        raise ValueError(f"PROFILE must be one of {sorted(PROFILES)}, got {PROFILE!r}")
+    return PROFILES[PROFILE]
+
+
+def output_dirs(profile: Profile | str, output_root: str | Path) -> tuple[Path, Path]:
+    """``(figures_dir, results_dir)`` of ``profile`` under ``output_root`` (created): ``figures/`` and
+    ``results/`` for ``as_written``, ``figures/as_run/`` and ``results/as_run/`` for ``as_run``; the file
+    names inside are the same under both."""
+    name = profile.name if isinstance(profile, Profile) else profile_parameter(profile).name
+    if name not in PROFILE_SUBFOLDER:
+        raise ValueError(f"profile must be one of {sorted(PROFILE_SUBFOLDER)}, got {name!r}")
+    root = Path(output_root)
+    dirs = tuple(root / kind / PROFILE_SUBFOLDER[name] for kind in ("figures", "results"))
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    return dirs
+
+
+def notebook_profile(PROFILE, ctx):  # noqa: N803 (the papermill name)
+    """``(profile, ctx)`` for a notebook: the validated ``PROFILE`` and the notebook context
+    (:class:`quadlib.reproduction.notebook.NotebookContext`) writing to the profile's folders.  Under
+    ``as_run`` the simulated length is the profile's (20 s), or the notebook's if shorter (quick mode);
+    under ``as_written`` the context is returned unchanged."""
+    profile = profile_parameter(PROFILE)
+    if profile == AS_WRITTEN:
+        return profile, ctx
+    figures_dir, results_dir = output_dirs(profile, ctx.output_root)
+    return profile, replace(ctx, figures_dir=figures_dir, results_dir=results_dir,
+                            t_final=min(ctx.t_final, profile.t_final))
+
+
+def chapter4_options(profile: Profile, controller: str = "PD") -> dict:
+    """The keywords of :func:`quadlib.simulation.scenarios.run_chapter4_pd` / ``run_chapter4_nmpc`` that carry
+    ``profile``'s switches (the as_written values are those functions' defaults)."""
+    out = {"integrator": profile.plant_integrator, "yaw_first_step": profile.yaw_first_step,
+           "q_time_basis": profile.ekf_q_time_basis}
+    if controller == "PD":
+        out["derivative"] = profile.pd_derivative
+    return out
+
+
+def chapter5_options(profile: Profile) -> dict:
+    """The :class:`quadlib.simulation.formation.FormationScenario` fields that carry ``profile``'s switches
+    (the EKF tuning needs the control period: :func:`chapter5_ekf`)."""
+    return {"pd_derivative": profile.pd_derivative, "plant_integrator": profile.plant_integrator}
+
+
+def chapter5_ekf(profile: Profile, dt: float) -> EKFSettings:
+    """The formation's EKF settings (4.79) at the control period ``dt`` [s] under ``profile``."""
+    return EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis)
 
 
 def _switch(name: str) -> Switch:
@@ -221,37 +280,27 @@ def run_chapter4(profile: Profile, controller: str, ekf: bool = False, gains: PD
                  limits: InputLimits = InputLimits(), noise: NoiseModel | None = None) -> Result:
     """One section-4.5 run under ``profile``: ``controller`` ``'PD'`` (gains default: Table 4.3) or ``'NMPC'``
     (settings default: Table 4.4, backend ``rti``), full-state or EKF-based (seeded noise)."""
-    ref = reference(profile, params)
     if controller == "PD":
-        gains = gains or PDGains.thesis_table_4_3()
-        dt = PD_DT
-        ctrl = CascadePD(gains, ref, dt, params, limits, derivative=profile.pd_derivative)
+        result = run_chapter4_pd(gains or PDGains.thesis_table_4_3(), profile.t_final, params, limits, ekf=ekf,
+                                 noise=noise, seed=seed, **chapter4_options(profile, "PD"))
     elif controller == "NMPC":
-        settings = nmpc_settings or NMPCSettings()
-        dt = settings.dt
-        ctrl = NMPCController(NMPC(settings, params, limits), ref)
+        result = run_chapter4_nmpc(nmpc_settings or NMPCSettings(), profile.t_final, params, limits, ekf=ekf,
+                                   noise=noise, seed=seed, **chapter4_options(profile, "NMPC"))
     else:
         raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
-    meta = {"controller": controller, "ekf": ekf, "seed": seed, "profile": describe(profile)}
-    if controller == "NMPC":
-        meta["horizon"] = settings.horizon
-    estimator = rng = None
-    if ekf:
-        estimator = EKF(EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis), params, x0=chapter4_x0())
-        noise, rng = noise or NoiseModel(), np.random.default_rng(seed)
-    return run_closed_loop(ctrl, ref, chapter4_x0(), profile.t_final, dt, params, estimator=estimator,
-                           noise=noise if ekf else None, rng=rng, integrator=profile.plant_integrator,
-                           meta=meta)
+    result.meta["profile"] = describe(profile)
+    return result
 
 
-def run_chapter5(profile: Profile, controller: str, ekf: bool = False, seed: int = 0):
-    """The section-5.3 formation under ``profile`` (length, EKF tuning; see :data:`CHAPTER5_NOT_WIRED`)."""
+def run_chapter5(profile: Profile, controller: str, ekf: bool = False, seed: int = 0, **overrides):
+    """The section-5.3 formation under ``profile`` (every switch; gains default: Tables 4.3 and 5.1)."""
     if controller not in ("PD", "NMPC"):
         raise ValueError(f"controller must be 'PD' or 'NMPC', got {controller!r}")
     dt = NMPCSettings().dt if controller == "NMPC" else PD_DT
-    overrides = {"ekf": EKFSettings.thesis_4_79(dt, q_time_basis=profile.ekf_q_time_basis)} if ekf else {}
+    if ekf:
+        overrides.setdefault("ekf", chapter5_ekf(profile, dt))
     return run_formation(FormationScenario.thesis(controller.lower(), estimator=ekf, t_final=profile.t_final,
-                                                  dt=dt, seed=seed, **overrides))
+                                                  dt=dt, seed=seed, **chapter5_options(profile), **overrides))
 
 
 def profile_runs(profile: Profile, tables=FULL_STATE_TABLES, seed: int = 0) -> dict[str, dict]:
@@ -265,13 +314,13 @@ def profile_runs(profile: Profile, tables=FULL_STATE_TABLES, seed: int = 0) -> d
 
 
 def profile_table(profile: Profile, key: str, runs: dict, error_definition: str | None = None,
-                  settling_definition: str | None = None) -> dict:
+                  settling_definition: str | None = None, follower: int = 1) -> dict:
     """Table ``key``-shaped metrics of ``runs`` (``{"PD": ..., "NMPC": ...}``) under the profile's definitions
-    (or the ones given); chapter-5 tables describe follower F1, as the thesis's."""
+    (or the ones given); chapter-5 tables describe ``follower`` (1 = F1, as the thesis's; 2 = F2)."""
     error_definition = error_definition or profile.error_definition
     settling_definition = settling_definition or profile.settling_definition
     if key in CHAPTER5_TABLES:
-        return {c: follower_tracking_table(r, 1, error_definition=error_definition,
+        return {c: follower_tracking_table(r, follower, error_definition=error_definition,
                                            settling_definition=settling_definition) for c, r in runs.items()}
     out = {}
     for controller, result in runs.items():
@@ -279,185 +328,10 @@ def profile_table(profile: Profile, key: str, runs: dict, error_definition: str 
         if controller == "NMPC":
             preview = float(result.meta["horizon"]) * float(result.meta["dt"])
         out[controller] = tracking_table(
-            result, yaw_switch_times=reference(profile).yaw.switch_times(profile.t_final), preview_s=preview,
+            result, yaw_switch_times=reference(profile).yaw.switch_times(float(result.t[-1])), preview_s=preview,
             error_definition=error_definition, settling_definition=settling_definition,
             yaw_step_time=profile.yaw_first_step)
     return out
-
-
-# --- distance to the thesis's cells --------------------------------------------------------------------------
-
-def score_cells(ours: dict, table_keys=FULL_STATE_TABLES, metrics=SCORED_METRICS) -> dict:
-    """Distance of ``ours`` (``{table key: {controller: {axis: {metric: value}}}}``) to the thesis's cells.
-
-    Returns ``n_cells``, ``n_within_factor_2`` (0.5 <= ours/thesis <= 2), ``median_abs_log10`` (median over
-    the cells of |log10(ours / thesis)|; a zero or infinite value of ours counts as infinitely far) and the
-    ``cells`` themselves.  Cells where the thesis prints 0 cannot be scored on a ratio and are left out.
-    """
-    thesis = thesis_reported()
-    cells = []
-    for key in table_keys:
-        for controller, axes in ours[key].items():
-            for axis, values in axes.items():
-                for metric in metrics:
-                    ref = thesis[key][controller][axis].get(metric)
-                    if ref is None or ref == 0:
-                        continue
-                    mine = values[metric]
-                    ok = mine is not None and math.isfinite(mine) and mine > 0
-                    dist = abs(math.log10(mine / ref)) if ok else math.inf
-                    cells.append({"table": key, "controller": controller, "axis": axis, "metric": metric,
-                                  "thesis": ref, "ours": mine, "abs_log10": dist})
-    dists = [c["abs_log10"] for c in cells]
-    return {"n_cells": len(cells), "n_within_factor_2": sum(d <= math.log10(2) for d in dists),
-            "median_abs_log10": float(np.median(dists)) if dists else math.nan, "cells": cells}
-
-
-def score_profile(profile: Profile | str, tables=FULL_STATE_TABLES, runs: dict | None = None,
-                  error_definition: str | None = None, settling_definition: str | None = None,
-                  metrics=SCORED_METRICS, seed: int = 0) -> dict:
-    """Run ``profile`` (or reuse ``runs`` from :func:`profile_runs`) and score its tables (:func:`score_cells`).
-
-    Returns the score, the profile, its tables and the switches its chapter-5 runs could not apply.
-    """
-    profile = get_profile(profile) if isinstance(profile, str) else profile
-    runs = runs if runs is not None else profile_runs(profile, tables, seed)
-    ours = {key: profile_table(profile, key, runs[key], error_definition, settling_definition) for key in tables}
-    score = score_cells(ours, tables, metrics)
-    score["profile"] = describe(profile)
-    score["tables"] = ours
-    score["not_applied_in_chapter_5"] = [f for f in CHAPTER5_NOT_WIRED if getattr(profile, f) != getattr(AS_WRITTEN, f)
-                                         and any(k in CHAPTER5_TABLES for k in tables)]
-    return score
-
-
-#: Profile fields the runs of each table depend on (the others only change how runs are measured or tuned).
-RUN_FIELDS = {key: ("pd_derivative", "plant_integrator", "t_final", "yaw_first_step", "ekf_q_time_basis")
-              for key in CHAPTER4_TABLES}
-RUN_FIELDS.update({key: ("t_final", "ekf_q_time_basis") for key in CHAPTER5_TABLES})
-
-
-class RunCache:
-    """The runs of profiles, made once per table and per value of the fields those runs depend on."""
-
-    def __init__(self, seed: int = 0) -> None:
-        self.seed = seed
-        self._runs: dict[tuple, dict] = {}
-
-    def get(self, profile: Profile, tables) -> dict[str, dict]:
-        out = {}
-        for key in tables:
-            if key not in RUN_FIELDS:
-                raise ValueError(f"tables must be among {sorted(RUN_FIELDS)}, got {key!r}")
-            k = (key,) + tuple(getattr(profile, f) for f in RUN_FIELDS[key])
-            if k not in self._runs:
-                self._runs[k] = profile_runs(profile, (key,), self.seed)[key]
-            out[key] = self._runs[k]
-        return out
-
-
-def candidate_scores(profiles=("as_written", "as_run"), tables=FULL_STATE_TABLES, seed: int = 0,
-                     cache: RunCache | None = None) -> dict:
-    """Each Error (%) candidate scored on the Error cells and each T_r candidate on the T_r cells, per profile.
-
-    Returns ``{profile: {"error_pct": {definition: score}, "tr5_s": {definition: score}}}`` (scores without
-    their cells).  The runs of a profile are made once and measured by every definition.
-    """
-    cache = cache or RunCache(seed)
-    out = {}
-    for name in profiles:
-        profile = get_profile(name) if isinstance(name, str) else name
-        runs = cache.get(profile, tables)
-        out[profile.name] = {
-            "error_pct": {d: _summary(score_profile(profile, tables, runs, error_definition=d, metrics=("error_pct",)))
-                          for d in ERROR_DEFINITIONS},
-            "tr5_s": {d: _summary(score_profile(profile, tables, runs, settling_definition=d, metrics=("tr5_s",)))
-                      for d in SETTLING_DEFINITIONS},
-        }
-    return out
-
-
-def ablation(profile: Profile | str = "as_run", tables=FULL_STATE_TABLES, seed: int = 0,
-             cache: RunCache | None = None) -> dict:
-    """Score of ``profile``, of ``profile`` with each switch of :data:`SWITCHES` turned off alone, and with
-    each of :data:`DROPPED_SWITCHES` turned on alone."""
-    profile = get_profile(profile) if isinstance(profile, str) else profile
-    cache = cache or RunCache(seed)
-
-    def score(p: Profile) -> dict:
-        return _summary(score_profile(p, tables, cache.get(p, tables)))
-
-    out = {"all switches": score(profile)}
-    for switch in SWITCHES:
-        out[f"without {switch.name}"] = score(without_switch(profile, switch.name))
-    for switch in DROPPED_SWITCHES:
-        out[f"with {switch.name}"] = score(with_switch(profile, switch.name))
-    return out
-
-
-def length_sweep(profile: Profile | str = "as_run", lengths=(15.0, 20.0, 25.0, 30.0, 40.0, 60.0),
-                 tables=("table_4_5_full_state",), seed: int = 0, cache: RunCache | None = None) -> dict:
-    """Distance to the thesis's cells of ``profile`` run for each simulation length [s] (the others unchanged)."""
-    profile = get_profile(profile) if isinstance(profile, str) else profile
-    cache = cache or RunCache(seed)
-    out = {}
-    for t in lengths:
-        p = replace(profile, t_final=float(t))
-        out[f"{t:g}"] = _summary(score_profile(p, tables, cache.get(p, tables)))
-    return out
-
-
-#: Table groups of :func:`evidence`: the noise-free tables of each chapter, and the EKF-based ones.
-EVIDENCE_GROUPS = {"table_4_5": ("table_4_5_full_state",), "table_5_3": ("table_5_3_follower_full_state",),
-                   "tables_4_5_and_5_3": FULL_STATE_TABLES, "table_4_6": ("table_4_6_ekf",),
-                   "table_5_4": ("table_5_4_follower_ekf",)}
-
-
-def evidence(seed: int = 0, groups=tuple(EVIDENCE_GROUPS)) -> dict:
-    """Everything the report needs to judge the profiles: per table group the score and cells of each profile,
-    the metric candidates and the ablation; the length sweep; the inferred w2 and what the other readings of
-    (4.17) would need; the analytic follower z cell.  JSON-able (``quadlib.reproduction.results.write_json``)."""
-    from quadlib.formation.follower_pd import FollowerPDGains
-
-    cache = RunCache(seed)
-    out: dict = {"seed": seed, "profiles": {n: describe(p) for n, p in PROFILES.items()},
-                 "switches": [{"name": s.name, "values": s.values, "evidence": s.evidence, "verdict": s.verdict,
-                               "adopted": s in SWITCHES} for s in SWITCHES + DROPPED_SWITCHES],
-                 "chapter_5_not_wired": list(CHAPTER5_NOT_WIRED), "groups": {}}
-    for group in groups:
-        tables = EVIDENCE_GROUPS[group]
-        scores = {n: score_profile(p, tables, cache.get(p, tables)) for n, p in PROFILES.items()}
-        out["groups"][group] = {"tables": list(tables), "scores": scores,
-                                "candidates": candidate_scores(tuple(PROFILES), tables, cache=cache),
-                                "ablation": ablation(AS_RUN, tables, cache=cache)}
-    out["length_sweep_table_4_5"] = length_sweep(AS_RUN, cache=cache)
-    w2 = {"as_run (inferred)": inferred_w2(AS_RUN)}
-    for label, p in (("as_run with the corrective thrust term", replace(AS_RUN, ga_thrust_cost="corrective")),
-                     ("as_written with the literal thrust term", replace(AS_WRITTEN, ga_thrust_cost="literal")),
-                     ("as_written", AS_WRITTEN)):
-        try:
-            w2[label] = inferred_w2(p)
-        except ValueError as exc:
-            w2[label] = str(exc)
-    out["w2_from_min_JG_1_2821"] = w2
-    g = FollowerPDGains.thesis_table_5_1()
-    out["follower_z_lag_pct_analytic"] = {"ours": follower_lag_pct(g.kp_z, g.kd_z, t_final=AS_RUN.t_final),
-                                          "thesis": thesis_reported()["table_5_3_follower_full_state"]["PD"]["z"]["error_pct"]}
-    return out
-
-
-def write_evidence(results_dir=None, seed: int = 0) -> dict:
-    """Compute :func:`evidence` and write it to ``results/profile_evidence.json`` (returns it)."""
-    from quadlib.core.paths import RESULTS_DIR
-    from quadlib.reproduction.results import write_json
-
-    data = evidence(seed)
-    write_json(results_dir or RESULTS_DIR, "profile_evidence", data)
-    return data
-
-
-def _summary(score: dict) -> dict:
-    return {k: score[k] for k in ("n_cells", "n_within_factor_2", "median_abs_log10")}
 
 
 def follower_lag_pct(kp_z: float, kd_z: float, climb_rate: float = 0.1, t_final: float = 20.0) -> float:

@@ -57,7 +57,7 @@ def _leader_controller(sc: FormationScenario) -> Controller:
     if sc.leader.controller == "nmpc":
         from quadlib.control.nmpc import NMPC, NMPCController
         return NMPCController(NMPC(sc.nmpc, sc.params, sc.limits, share=True), sc.reference)
-    return CascadePD(sc.leader_gains, sc.reference, sc.dt, sc.params, sc.limits)
+    return CascadePD(sc.leader_gains, sc.reference, sc.dt, sc.params, sc.limits, derivative=sc.pd_derivative)
 
 
 def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidance) -> Controller:
@@ -66,7 +66,7 @@ def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidan
         from quadlib.control.nmpc import NMPC, NMPCController
         return NMPCController(NMPC(sc.follower_nmpc, sc.params, sc.limits, share=True), guidance)
     return PDFollowerController(FollowerPD(sc.follower_gains, sc.dt, sc.params, sc.limits, sc.follower_pd_rate,
-                                           sc.follower_feedforward_tau), guidance)
+                                           sc.follower_feedforward_tau, derivative=sc.pd_derivative), guidance)
 
 
 def _active(injectors: list, sc: FormationScenario, stages: tuple) -> list[np.ndarray]:
@@ -92,7 +92,8 @@ def _promote(sc: FormationScenario, agents: list, guidances: list, slots: Format
     if sc.followers[j].controller == "nmpc":
         new.controller.reference = reference                      # keeps its NMPC, warm start and counters
     else:
-        new.controller = CascadePD(sc.leader_gains, reference, sc.dt, sc.params, sc.limits)
+        new.controller = CascadePD(sc.leader_gains, reference, sc.dt, sc.params, sc.limits,
+                                   derivative=sc.pd_derivative)
         new.controller.reset()
     new.guidance = None
     slots.anchor = j
@@ -183,7 +184,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         if bar is not None:
             bar.update(1)
 
-    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt)).run(t, after_step=after_step)
+    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt, sc.plant_integrator), sc.plant_integrator).run(
+        t, after_step=after_step)
     if bar is not None:
         bar.close()
     for g, a in zip(guidances, fleet_agents[1:]):
