@@ -23,10 +23,11 @@ def _reproduce(args) -> int:
     from quadlib.reproduction.pipeline import NotebookExecutionError, reproduce, resolve_folders
     from quadlib.reproduction.publish import OutputBusyError
 
-    logging.basicConfig(level=logging.WARNING, format="[reproduce] %(message)s", handlers=[_CurrentStream("stderr")])
+    handler = _CurrentStream("stderr")
+    handler.addFilter(_quiet_cluster)                     # the in-process scheduler's and nannies' INFO chatter
+    logging.basicConfig(level=logging.WARNING, format="[reproduce] %(message)s", handlers=[handler])
     for name in ("quadlib.reproduction.pipeline", "quadlib.reproduction.publish", "quadlib.reproduction.jobs"):
         logging.getLogger(name).setLevel(logging.INFO)
-    logging.getLogger("distributed").setLevel(logging.WARNING)   # the in-process scheduler's INFO chatter
     # nbconvert warns on every report that the notebooks' figures carry no alternative text (it supplies one)
     logging.getLogger("traitlets").setLevel(logging.ERROR)
     extra = {name: parameter_value(value) for name, value in (args.parameter or [])}
@@ -108,6 +109,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"kernel 'quadlib': {register_kernel()}")
         return 0
     return 2
+
+
+def _quiet_cluster(record: logging.LogRecord) -> bool:
+    """Let Dask's own messages through only from WARNING up (distributed sets its loggers' levels itself when
+    a cluster starts, so a logger level set here does not hold)."""
+    return record.levelno >= logging.WARNING or record.name.split(".")[0] not in ("distributed", "tornado", "bokeh")
 
 
 class _CurrentStream(logging.StreamHandler):

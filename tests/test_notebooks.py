@@ -26,23 +26,27 @@ def test_notebooks_are_committed_clean():
 @pytest.mark.notebook
 @pytest.mark.parametrize("spec", NOTEBOOKS, ids=[nb.name for nb in NOTEBOOKS])
 def test_notebook_quick_mode_outputs(quick_run, spec):
+    """Under every profile it runs under: the files it promises, and its figures as images in cell outputs."""
     root, _ = quick_run
-    for fig in spec.figures:
-        path = root / "figures" / fig
-        assert path.exists() and path.stat().st_size > 1000, path
-    for res in spec.results:
-        path = root / "results" / res
-        assert path.exists(), path
-        if res.endswith(".json"):
-            json.loads(path.read_text())
-    html = root / "reports" / f"{spec.name}.html"
-    text = html.read_text()
-    # images in cell outputs, not anywhere in the page (nbconvert's CSS holds base64 PNGs of its own)
-    saved = [f for f in read_manifest(root / "reports")[spec.name]["figures"] if f.endswith(".png")]
-    assert len(output_images(text)) >= len(saved) >= len(spec.figures), (spec.name, saved)
-    assert external_loads(text) == [], spec.name
-    for noise in ("TqdmWarning", "IProgress not found", "KeyboardInterrupt", "running over TCP", ".staging-"):
-        assert noise not in text, (spec.name, noise)
+    for profile in spec.profiles:
+        figures, tables = spec.outputs(profile)
+        sub = "" if profile == "as_written" else profile
+        for fig in figures:
+            path = root / "figures" / sub / fig
+            assert path.exists() and path.stat().st_size > 1000, path
+        for res in tables:
+            path = root / "results" / sub / res
+            assert path.exists(), path
+            if res.endswith(".json"):
+                json.loads(path.read_text())
+        key = spec.name if profile == "as_written" else f"{spec.name}.{profile}"
+        text = (root / "reports" / f"{key}.html").read_text()
+        # images in cell outputs, not anywhere in the page (nbconvert's CSS holds base64 PNGs of its own)
+        saved = [f for f in read_manifest(root / "reports")[key]["figures"] if f.endswith(".png")]
+        assert len(output_images(text)) >= len(saved) >= len(figures), (key, saved)
+        assert external_loads(text) == [], key
+        for noise in ("TqdmWarning", "IProgress not found", "KeyboardInterrupt", "running over TCP", ".staging-"):
+            assert noise not in text, (key, noise)
 
 
 def output_images(page: str) -> list[str]:
@@ -79,6 +83,8 @@ def test_index_links_every_report(quick_run):
     text = index.read_text()
     for spec in NOTEBOOKS:
         assert f'href="{spec.name}.html"' in text
+        for profile in spec.profiles[1:]:
+            assert f'href="{spec.name}.{profile}.html"' in text
 
 
 def test_unknown_notebook_parameter_is_an_error():

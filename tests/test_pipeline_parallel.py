@@ -162,6 +162,9 @@ def test_job_plan_order_priorities_and_bad_dependencies():
     assert by_key["02.as_run"].pass_profile and by_key["02"].pass_profile and not by_key["01"].pass_profile
     assert by_key["02"].priority > by_key["01"].priority > by_key["06"].priority
     assert [j.key for j in jobs.plan_jobs(specs, specs[2:3])] == ["05"]     # --only 05: 02's results exist
+    assert by_key["02.as_run"].after == () and by_key["02"].after == ()
+    in_order = (NotebookSpec("02", "x", profiles=("as_written", "as_run"), profiles_in_order=True),)
+    assert {j.key: j.after for j in jobs.plan_jobs(in_order, in_order)} == {"02": (), "02.as_run": ("02",)}
     with pytest.raises(ValueError, match="after names '04', which is no notebook"):
         jobs.plan_jobs((NotebookSpec("05", "x", after=("04",)),), ())
     cyclic = (NotebookSpec("01", "x", after=("02",)), NotebookSpec("02", "x", after=("01",)))
@@ -178,3 +181,14 @@ def test_the_real_notebooks_dependencies():
     assert set(by_name["06_reproduction_report"].after) == set(by_name) - {"06_reproduction_report"}
     plan = jobs.plan_jobs(pipeline.NOTEBOOKS, pipeline.NOTEBOOKS)
     assert plan[-1].notebook == "06_reproduction_report"
+
+
+def test_a_profile_that_writes_other_files_declares_them():
+    spec = NotebookSpec("04", "x", ("fig_a.png", "fig_b.png"), ("t.json",), profiles=("as_written", "as_run"),
+                        other_outputs=(("as_run", ("fig_a.png",), ("t.json", "u.json")),))
+    assert spec.outputs("as_written") == (("fig_a.png", "fig_b.png"), ("t.json",))
+    assert spec.outputs("as_run") == (("fig_a.png",), ("t.json", "u.json"))
+    with pytest.raises(ValueError, match="does not run under profile 'fast'"):
+        spec.outputs("fast")
+    with pytest.raises(ValueError, match=r"other_outputs entries are \(profile, figures, results\)"):
+        NotebookSpec("04", "x", other_outputs=(("as_run", (), ()),))

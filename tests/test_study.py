@@ -439,3 +439,16 @@ def test_the_cli_log_handler_writes_to_the_current_stderr_not_a_closed_one(monke
             if h not in before:
                 logger.removeHandler(h)
         logger.setLevel(level)
+
+
+def test_the_reproduce_log_drops_dask_info_chatter_but_keeps_its_warnings_and_ours():
+    import logging
+
+    from quadlib.cli import _quiet_cluster
+
+    def record(name, level):
+        return logging.LogRecord(name, level, __file__, 1, "m", (), None)
+
+    assert not _quiet_cluster(record("distributed.scheduler", logging.INFO))
+    assert _quiet_cluster(record("distributed.nanny", logging.WARNING))
+    assert _quiet_cluster(record("quadlib.reproduction.jobs", logging.INFO))

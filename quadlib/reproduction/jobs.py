@@ -1,8 +1,8 @@
 """The reproduce run as a graph of jobs, executed in parallel on one Dask ``LocalCluster`` (or serially).
 
 A job is one (notebook, profile) pair (:class:`Job`).  Its dependencies are the jobs of the notebooks its
-:class:`~quadlib.reproduction.pipeline.NotebookSpec` lists in ``after`` (every profile of them), restricted to
-the notebooks of this run: with ``--only 05`` notebook 05 reads the ``results/`` already published.
+:class:`~quadlib.reproduction.pipeline.NotebookSpec` lists in ``after`` (every profile of them), and with
+``profiles_in_order`` the same notebook's run under the previous profile, restricted to the notebooks of this run: with ``--only 05`` notebook 05 reads the ``results/`` already published.
 
 :func:`execute_jobs` drives the graph from the calling process: a job is submitted once every job it waits for
 has finished and its outputs are merged (``prepare(job)`` makes its private staging then), the finished jobs'
@@ -96,9 +96,12 @@ def plan_jobs(specs: Sequence, selected: Sequence) -> list[Job]:
                 dependents[name] += 1
     # a higher priority runs first: the notebooks others wait for, then the selection's order
     index = {name: i for i, name in enumerate(chosen)}
-    return [Job(j.notebook, j.profile, waits[name], j.pass_profile, j.cluster_parameter,
+    def own_previous(name: str, i: int) -> tuple[str, ...]:     # NotebookSpec.profiles_in_order
+        return (jobs_of[name][i - 1].key,) if i and chosen[name].profiles_in_order else ()
+
+    return [Job(j.notebook, j.profile, waits[name] + own_previous(name, i), j.pass_profile, j.cluster_parameter,
                 priority=100 * dependents[name] - index[name])
-            for name in ordered for j in jobs_of[name]]
+            for name in ordered for i, j in enumerate(jobs_of[name])]
 
 
 def _depends(chosen: dict, name: str, on: str) -> bool:

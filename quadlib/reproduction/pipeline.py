@@ -46,6 +46,11 @@ class NotebookSpec:
     ``"as_written"`` gets papermill's ``PROFILE`` and must declare it); ``after``: the notebooks whose
     ``results/`` it reads (it starts once they have finished); ``cluster_parameter``: the parameter that
     receives the pipeline's Dask scheduler address, for a notebook sending its own tasks to the cluster.
+    ``figures``/``results`` are what the ``as_written`` run writes; ``other_outputs`` holds, per other
+    profile, ``(profile, figures, results)`` when that run writes other files (it writes them under
+    ``figures/<profile>/`` and ``results/<profile>/``, :func:`quadlib.reproduction.profiles.output_dirs`);
+    ``profiles_in_order``: each profile's run waits for the previous profile's run of the same notebook
+    (notebook 02's ``as_run`` run scores the gains the ``as_written`` run has just tuned).
     """
 
     name: str
@@ -55,12 +60,28 @@ class NotebookSpec:
     profiles: tuple[str, ...] = (jobs.DEFAULT_PROFILE,)
     after: tuple[str, ...] = ()
     cluster_parameter: str | None = None
+    other_outputs: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = ()
+    profiles_in_order: bool = False
+
+    def outputs(self, profile: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """``(figures, results)`` the run under ``profile`` writes (names inside that profile's folders)."""
+        if profile not in self.profiles:
+            raise ValueError(f"notebook {self.name} does not run under profile {profile!r}; it runs under "
+                             f"{self.profiles}")
+        for other, figures, results in self.other_outputs:
+            if other == profile:
+                return figures, results
+        return self.figures, self.results
 
     def __post_init__(self) -> None:
         if not self.profiles or len(set(self.profiles)) != len(self.profiles) or not all(
                 isinstance(p, str) and p.isidentifier() for p in self.profiles):
             raise ValueError(f"NotebookSpec {self.name!r}: profiles must be distinct names such as "
                              f"('as_written', 'as_run'), got {self.profiles!r}")
+        for entry in self.other_outputs:
+            if len(entry) != 3 or entry[0] not in self.profiles[1:]:
+                raise ValueError(f"NotebookSpec {self.name!r}: other_outputs entries are (profile, figures, "
+                                 f"results) for one of its other profiles {self.profiles[1:]}, got {entry!r}")
         if isinstance(self.after, str):
             raise ValueError(f"NotebookSpec {self.name!r}: after must be a tuple of notebook names, "
                              f"got the text {self.after!r}")
@@ -70,30 +91,52 @@ def _figs(*numbers: str) -> tuple[str, ...]:
     return tuple("fig_" + n.replace(".", "_") + ".png" for n in numbers)
 
 
+#: The two profiles of the thesis's notebooks (:mod:`quadlib.reproduction.profiles`).
+AS_WRITTEN_AND_AS_RUN = (jobs.DEFAULT_PROFILE, "as_run")
+#: Tables notebook 04 writes under both profiles (with the metric candidates' scores, ``scores_<table>.json``).
+EKF_TABLES = ("table_4_5_full_state.json", "table_4_5_full_state.md", "table_4_6_ekf.json", "table_4_6_ekf.md",
+              "transient_metrics.json", "scores_table_4_5_full_state.json", "scores_table_4_6_ekf.json")
+#: Tables notebook 05 writes under both profiles (follower F1, and F2 in ``*_f2.json``).
+FORMATION_TABLES = ("table_5_1_follower_pd.json", "table_5_1_follower_pd.md", "table_5_2_follower_nmpc.json",
+                    "table_5_3_follower_full_state.json", "table_5_3_follower_full_state.md",
+                    "table_5_3_follower_full_state_f2.json", "table_5_4_follower_ekf.json",
+                    "table_5_4_follower_ekf.md", "table_5_4_follower_ekf_f2.json", "formation_summary.json",
+                    "chapter_5_scenario.json", "scores_table_5_3_follower_full_state.json",
+                    "scores_table_5_4_follower_ekf.json")
+
 NOTEBOOKS = (
     NotebookSpec("01_quadrotor_model", "Model (3.30), frames, hover equilibrium, open-loop checks, "
                                        "controllability/observability at hover.",
                  _figs("nb01_open_loop"), ("model_checks.json", "table_4_2_model.json")),
     NotebookSpec("02_ga_pd", "Cascade PD tuned by the genetic algorithm: Table 4.3 and Figures 4.6-4.9.",
                  _figs("4.6", "4.7", "4.8", "4.9", "nb02_ga_history"),
-                 ("table_4_3_leader_pd.json", "table_4_3_leader_pd.md", "chapter_4_scenario.json")),
+                 ("table_4_3_leader_pd.json", "table_4_3_leader_pd.md", "chapter_4_scenario.json"),
+                 profiles=AS_WRITTEN_AND_AS_RUN, profiles_in_order=True,
+                 other_outputs=(("as_run", _figs("4.6", "4.7", "4.8", "4.9"),     # the thesis's gains, no GA run
+                                 ("table_4_3_leader_pd.json", "table_4_3_leader_pd.md", "chapter_4_scenario.json")),)),
     NotebookSpec("03_nmpc", "Multiple-shooting NMPC with CasADi: Table 4.4 settings, Figures 4.15-4.18, "
                             "solve-time statistics, solver backends.",
-                 _figs("4.15", "4.16", "4.17", "4.18"), ("table_4_4_leader_nmpc.json", "nmpc_timing.json")),
+                 _figs("4.15", "4.16", "4.17", "4.18"), ("table_4_4_leader_nmpc.json", "nmpc_timing.json"),
+                 profiles=AS_WRITTEN_AND_AS_RUN,
+                 other_outputs=(("as_run", _figs("4.15", "4.16", "4.17", "4.18"), ("table_4_4_leader_nmpc.json",)),)),
     NotebookSpec("04_ekf", "EKF-based PD and NMPC: Figures 4.10-4.14 and 4.19-4.23, Tables 4.5 and 4.6.",
                  _figs("4.10", "4.11", "4.12", "4.13", "4.14", "4.19", "4.20", "4.21", "4.22", "4.23",
                        "nb04_pd_estimation", "nb04_nmpc_estimation", "nb04_faults"),
-                 ("table_4_5_full_state.json", "table_4_5_full_state.md", "table_4_6_ekf.json",
-                  "table_4_6_ekf.md", "eq_4_79_ekf.json", "ekf_estimation.json"),
+                 EKF_TABLES + ("eq_4_79_ekf.json", "ekf_estimation.json", "table_4_5_pd_thesis_gains.json"),
+                 profiles=AS_WRITTEN_AND_AS_RUN,
+                 other_outputs=(("as_run", _figs("4.10", "4.11", "4.12", "4.13", "4.14", "4.19", "4.20", "4.21",
+                                                 "4.22", "4.23", "nb04_pd_estimation", "nb04_nmpc_estimation"),
+                                 EKF_TABLES + ("eq_4_79_ekf.json", "ekf_estimation.json",
+                                               "backend_difference.json")),),
                  # Table 4.3's gains (02) and the NMPC closed loop 03 caches (results/cache/nmpc_full_state.npz)
                  after=("02_ga_pd", "03_nmpc")),
     NotebookSpec("05_formation", "Leader-follower V formation: Lyapunov formation controller, follower PD "
                                  "and prediction-based NMPC, Figures 5.4-5.26, Tables 5.1, 5.3, 5.4.",
                  _figs(*[f"5.{n}" for n in range(4, 27)], "nb05_formation_top_view"),
-                 ("table_5_1_follower_pd.json", "table_5_1_follower_pd.md", "table_5_3_follower_full_state.json",
-                  "table_5_3_follower_full_state.md", "table_5_4_follower_ekf.json", "table_5_4_follower_ekf.md",
-                  "prediction_ablation.json", "prediction_ablation.md", "formation_summary.json",
-                  "chapter_5_scenario.json", "table_5_2_follower_nmpc.json"),
+                 FORMATION_TABLES + ("prediction_ablation.json", "prediction_ablation.md"),
+                 profiles=AS_WRITTEN_AND_AS_RUN,
+                 other_outputs=(("as_run", _figs(*[f"5.{n}" for n in range(4, 27)], "nb05_formation_top_view"),
+                                 FORMATION_TABLES),),
                  after=("02_ga_pd",)),                       # the leader's gains, results/table_4_3_leader_pd.json
     NotebookSpec("07_robustness", "Monte Carlo robustness study on Dask: wind, plant mismatch, sensor quality, "
                                   "link loss; where PD and NMPC break; the thesis's claims under disturbance.",
@@ -318,7 +361,7 @@ def report_entries(specs: Sequence[NotebookSpec]) -> list[ReportEntry]:
                 out.append(ReportEntry(job.key, spec.summary, spec.figures))
             else:
                 out.append(ReportEntry(job.key, f"{spec.summary} Profile {profile}.",
-                                       tuple(f"{profile}/{f}" for f in spec.figures)))
+                                       tuple(f"{profile}/{f}" for f in spec.outputs(profile)[0])))
     return out
 
 
