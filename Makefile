@@ -13,7 +13,7 @@ LAB_ROOT_FLAG := $(if $(filter 0,$(shell id -u)),--allow-root,)
 export OMP_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: reproduce test smoke lab bench study venv clean-reports
+.PHONY: reproduce test smoke lab bench evidence study venv clean-reports
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (quadlib supports Python 3.11-3.13)"; exit 1; }
@@ -39,6 +39,9 @@ smoke: venv  ## every notebook in quick mode (outputs under reports/quick/)
 
 bench: $(STAMP)  ## NMPC backends and GA speed (results/bench.json)
 	$(PY) -m quadlib bench
+
+evidence: $(STAMP)  ## the as_run profile's evidence (results/profile_evidence.json, ~2 CPU minutes; read by notebook 06)
+	$(PY) -m quadlib evidence
 
 study: $(STAMP)  ## a named parameter study on Dask: make study STUDY=formation STUDY_ARGS="--quick --scheduler tcp://host:8786"
 	$(PY) -m quadlib study $(or $(STUDY),formation) $(STUDY_ARGS)

@@ -1,7 +1,7 @@
 """Command line: ``python -m quadlib reproduce [--quick] [--only 01 02 ...] [-p NAME VALUE ...]
-[--jobs N | --serial]``, ``python -m quadlib bench``, ``python -m quadlib study <name> [--quick]
-[--scheduler tcp://host:8786] [--output DIR]`` and ``python -m quadlib kernel`` (registers the notebooks'
-Jupyter kernel)."""
+[--jobs N | --serial]``, ``python -m quadlib bench``, ``python -m quadlib evidence``, ``python -m quadlib study
+<name> [--quick] [--scheduler tcp://host:8786] [--output DIR]`` and ``python -m quadlib kernel`` (registers the
+notebooks' Jupyter kernel)."""
 from __future__ import annotations
 
 import argparse
@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     study.add_argument("--connect-timeout", type=float, default=None, metavar="SECONDS",
                        help="how long to wait for an existing scheduler (default 5 s)")
     study.add_argument("--list", action="store_true", help="list the defined studies and exit")
+    sub.add_parser("evidence", help="recompute the evidence of the as_run profile's switches and the metric "
+                                    "candidates (results/profile_evidence.json; outside make reproduce)")
     sub.add_parser("kernel", help="register the notebooks' Jupyter kernel 'quadlib' inside this environment")
     args = parser.parse_args(argv)
 
@@ -103,6 +105,12 @@ def main(argv: list[str] | None = None) -> int:
         return bench_main(quick=args.quick, output=args.output)
     if args.command == "study":
         return _study(args)
+    if args.command == "evidence":
+        from quadlib.reproduction.profile_evidence import write_evidence
+
+        write_evidence()
+        print("wrote results/profile_evidence.json")
+        return 0
     if args.command == "kernel":
         from quadlib.reproduction.kernel import register_kernel
 
