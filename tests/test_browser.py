@@ -235,8 +235,12 @@ def test_index_lists_every_report_with_thumbnails(browser, quick_run):
     text = index.read_text()
     for spec in NOTEBOOKS:
         assert f'href="{spec.name}.html"' in text
+    from quadlib.reproduction.pipeline import report_entries
+
     thumbnails = len(re.findall(r'<img[^>]*? src="data:image/png;base64,', text))
-    assert thumbnails == sum(len(_saved_pngs(index.parent, nb.name)) for nb in NOTEBOOKS) > 0
+    reports = [entry.name for entry in report_entries(NOTEBOOKS)]           # every notebook under every profile
+    assert any(name.endswith(".as_run") for name in reports)
+    assert thumbnails == sum(len(_saved_pngs(index.parent, name)) for name in reports) > 0
 
 
 @pytest.mark.notebook

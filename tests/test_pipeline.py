@@ -33,7 +33,11 @@ def fake_execute(write=None):
     def execute(name, params, reports_dir, timeout, progress_bar=False, notebooks_dir=None, report_name=None,
                 usage=None):
         root = Path(params["OUTPUT_ROOT"])
+        profile = params.get("PROFILE", "as_written")
         for rel, text in (write(name) if write else {}).items():
+            if profile != "as_written":          # as the notebooks do: figures/<profile>/, results/<profile>/
+                top, rest = rel.split("/", 1)
+                rel = f"{top}/{profile}/{rest}"
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             (root / rel).write_text(text)
         target = Path(reports_dir) / f"{report_name or name}.ipynb"
@@ -228,7 +232,8 @@ def test_index_lists_every_notebook_also_after_only(tmp_path, monkeypatch):
     for spec in NOTEBOOKS:
         assert f'href="{spec.name}.html"' in text and spec.summary.split(":")[0][:30] in text
     manifest = json.loads((index.parent / "manifest.json").read_text())
-    assert sorted(manifest) == sorted(nb.name for nb in NOTEBOOKS)
+    assert sorted(manifest) == sorted(entry.name for entry in pipeline.report_entries(NOTEBOOKS))
+    assert "02_ga_pd.as_run" in manifest
     assert manifest["01_quadrotor_model"]["figures"] == ["figures/fig_01.png"]
 
 

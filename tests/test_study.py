@@ -425,6 +425,8 @@ def test_the_cli_log_handler_writes_to_the_current_stderr_not_a_closed_one(monke
 
     logger = logging.getLogger("quadlib")
     before, level = list(logger.handlers), logger.level
+    for h in before:                                  # a CLI test before this one may have added its handler
+        logger.removeHandler(h)
     first = io.StringIO()
     monkeypatch.setattr(sys, "stderr", first)
     try:
@@ -436,8 +438,9 @@ def test_the_cli_log_handler_writes_to_the_current_stderr_not_a_closed_one(monke
         assert second.getvalue() == "study x: 3 runs to do\n"
     finally:
         for h in logger.handlers[:]:
-            if h not in before:
-                logger.removeHandler(h)
+            logger.removeHandler(h)
+        for h in before:
+            logger.addHandler(h)
         logger.setLevel(level)
 
 
