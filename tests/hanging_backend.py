@@ -7,12 +7,14 @@ from quadlib.control.nmpc.backends.ipopt import IpoptBackend
 
 
 class HangingIpopt(IpoptBackend):
-    """IPOPT in a watched child process, except that the child's solve sleeps for an hour (not registered)."""
+    """IPOPT in a watched child process, except that the child's solve first sleeps for 30 s, far beyond the
+    2 s watchdog (not registered; without the watchdog the solve returns, late but successful, and the test
+    fails instead of hanging)."""
 
     isolate = True
     solve_timeout = 2.0
 
     def solve_raw(self, warm, args):
         if self._remote is None:        # in the child: hang like FATROP in its restoration phase
-            time.sleep(3600)
+            time.sleep(30)
         return super().solve_raw(warm, args)
