@@ -50,7 +50,9 @@ class BackendResult:
     ``success`` is the backend's own verdict (converged / QP solved); the core also rejects non-finite
     numbers.  ``iterate`` may be ``None`` when the solver produced nothing usable.  ``iterations`` are NLP
     iterations (RTI/SQP: SQP steps, plus those of a backup solver), ``qp_iterations`` QP solves (RTI/SQP
-    only), ``detail`` an exception message or what went wrong (empty for a normal solve).
+    only), ``detail`` an exception message or what went wrong (empty for a normal solve).  ``cost`` (J_N of
+    (4.42)) and ``max_tilt`` (largest |phi|, |theta| of X_1..X_N [rad]) of the iterate's ``w``, when the backend
+    computed them already (the Riccati kernel of the RTI/SQP backends); ``None``: the core computes them.
     """
 
     success: bool
@@ -59,6 +61,8 @@ class BackendResult:
     iterate: Iterate | None
     qp_iterations: int | None = None
     detail: str = ""
+    cost: float | None = None
+    max_tilt: float | None = None
 
 
 class Backend(ABC):

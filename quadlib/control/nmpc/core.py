@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -117,7 +118,7 @@ def unwrap_yaw_reference(x_ref: np.ndarray, psi: float) -> np.ndarray:
     """``x_ref`` (N+1, 12) with its yaw made continuous along the horizon and moved by a multiple of 2 pi to
     within pi of the current yaw ``psi`` [rad] (same headings, the shortest turn)."""
     yaw = x_ref[:, State.PSI]
-    if abs(psi - yaw[0]) <= np.pi and np.all(np.abs(np.diff(yaw)) <= np.pi):
+    if abs(psi - yaw[0]) <= np.pi and (np.abs(yaw[1:] - yaw[:-1]) <= np.pi).all():
         return x_ref                                      # already continuous and within pi of psi
     out = np.array(x_ref, dtype=float, copy=True)
     yaw = np.unwrap(yaw)
@@ -313,22 +314,25 @@ class NMPC:
         except RuntimeError as exc:  # a backend should catch its solver's errors; this is the safety net
             res = BackendResult(False, "solver exception", 0, None, detail=str(exc))
         it = res.iterate
-        cost = self.ocp.cost(it.w, p) if res.success and it is not None else float("nan")
-        if not (res.success and _finite(it) and np.isfinite(cost)):
+        cost = float("nan")
+        if res.success and it is not None:                # the backend's J_N of it.w if it has one (the same number)
+            cost = self.ocp.cost(it.w, p) if res.cost is None else res.cost
+        if not (res.success and _finite(it) and math.isfinite(cost)):
             return self._fallback(shifted, x0, res, t_start)
         self.iterate = it
-        sol = self._solution(it.w, True, res, t_start, cost)
+        sol = self._solution(it.w, True, res, t_start, cost, max_tilt=res.max_tilt)
         if sol.tilt_violation > TILT_VIOLATION_TOL:
             self.counters["nmpc_tilt_violations"] += 1
         return sol
 
     def _solution(self, w: np.ndarray, success: bool, res: BackendResult, t_start: float, cost: float,
-                  fallback: bool = False) -> NMPCSolution:
+                  fallback: bool = False, max_tilt: float | None = None) -> NMPCSolution:
+        """The solution of plan ``w``; ``max_tilt``: its largest tilt if known (see ``OCP.tilt_violation``)."""
         X, U = self.ocp.unpack(w)
-        u = np.clip(U[0], self._u_min, self._u_max)  # IPOPT may relax bounds by ~1e-8
+        u = U[0].clip(self._u_min, self._u_max)  # IPOPT may relax bounds by ~1e-8 (np.clip, the method is cheaper)
         return NMPCSolution(u=u, U=U, X=X, success=success, status=res.status, iterations=res.iterations,
                             solve_time=time.perf_counter() - t_start, cost=cost, fallback=fallback,
-                            qp_iterations=res.qp_iterations, tilt_violation=self.ocp.tilt_violation(w))
+                            qp_iterations=res.qp_iterations, tilt_violation=self.ocp.tilt_violation(w, max_tilt))
 
     def _fallback(self, shifted: Iterate | None, x0: np.ndarray, res: BackendResult,
                   t_start: float) -> NMPCSolution:
@@ -354,4 +358,6 @@ class NMPC:
 
 
 def _finite(it: Iterate | None) -> bool:
-    return it is not None and all(np.all(np.isfinite(a)) for a in (it.w, it.lam_x, it.lam_g))
+    """Every number of the iterate is finite."""
+    return (it is not None and bool(np.isfinite(it.w).all()) and bool(np.isfinite(it.lam_x).all())
+            and bool(np.isfinite(it.lam_g).all()))

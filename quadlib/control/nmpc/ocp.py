@@ -198,6 +198,25 @@ def shift_stages(values: np.ndarray) -> np.ndarray:
     return np.concatenate([values[1:], values[-1:]], axis=0)
 
 
+def strided_view(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``values[index]`` as a view of the 1-D array ``values`` (reads and writes go to ``values``), for an
+    (R, C) index array whose rows are C consecutive positions a fixed stride apart (the layout's stage blocks,
+    e.g. :attr:`NLPLayout.u`); ``ValueError`` for any other index array."""
+    index = np.asarray(index)
+    if values.ndim != 1 or not values.flags.c_contiguous or index.ndim != 2 or index.size == 0:
+        raise ValueError(f"strided_view needs a contiguous 1-D array and a non-empty (R, C) index, got "
+                         f"shapes {values.shape}, {index.shape}")
+    rows, cols = index.shape
+    first = int(index[0, 0])
+    stride = int(index[1, 0]) - first if rows > 1 else cols
+    if not (np.array_equal(index, first + stride * np.arange(rows)[:, None] + np.arange(cols))
+            and stride >= cols and first >= 0 and index[-1, -1] < values.size):
+        raise ValueError("strided_view: the index rows are not consecutive positions a fixed stride apart "
+                         "within the array")
+    step = values.itemsize
+    return np.lib.stride_tricks.as_strided(values[first:], shape=(rows, cols), strides=(stride * step, step))
+
+
 class OCP:
     """The NLP of the module docstring for one set of settings, model parameters and limits, built once.
 
@@ -313,6 +332,9 @@ class OCP:
         if not all(np.array_equal(positions(M, p, lay.n_p), idx.ravel())
                    for M, idx in zip(self.parameters(p), (lay.p_x0, lay.p_ref))):
             raise AssertionError("NMPC layout: index maps of the parameter vector do not match p")
+        self._p_ref_end = N_STATES * (N + 2)                         # p = [X(k), R_X(k), ...] (parameter_vector)
+        if not np.array_equal(np.concatenate([lay.p_x0, lay.p_ref.ravel()]), np.arange(self._p_ref_end)):
+            raise AssertionError("NMPC layout: X(k) and R_X(k) are not the leading entries of p")
         Q, active = self.neighbour_parameters(p)
         if not (all(np.array_equal(positions(Q[m], p, lay.n_p), lay.p_nb[:, m].ravel()) for m in range(M))
                 and np.array_equal(positions(active, p, lay.n_p), lay.p_active)):
@@ -352,9 +374,14 @@ class OCP:
             check_size(name, arr.shape, (n,))
         self.tilt_index = lay.x[1:][:, list(TILT_STATES)].ravel()
 
-    def tilt_violation(self, w: np.ndarray) -> float:
-        """Largest |phi|, |theta| of X_1..X_N beyond tilt_ref_max [rad] (0 when (4.62) holds)."""
-        return max(0.0, float(np.max(np.abs(w[self.tilt_index]))) - self.limits.tilt_ref_max)
+    def max_tilt(self, w: np.ndarray) -> float:
+        """Largest |phi|, |theta| of X_1..X_N of a decision vector [rad]."""
+        return float(np.max(np.abs(w[self.tilt_index])))
+
+    def tilt_violation(self, w: np.ndarray, max_tilt: float | None = None) -> float:
+        """Largest |phi|, |theta| of X_1..X_N beyond tilt_ref_max [rad] (0 when (4.62) holds); ``max_tilt``:
+        :meth:`max_tilt` of ``w`` when the caller has it already."""
+        return max(0.0, (self.max_tilt(w) if max_tilt is None else max_tilt) - self.limits.tilt_ref_max)
 
     # --- numeric helpers ----------------------------------------------------------------------------------
     def cold_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -376,8 +403,8 @@ class OCP:
         """
         lay = self.layout
         p = np.zeros(lay.n_p)
-        p[lay.p_x0] = x0
-        p[lay.p_ref] = x_ref
+        p[:N_STATES] = x0                                   # = p[lay.p_x0], p[lay.p_ref]: the leading entries
+        p[N_STATES:self._p_ref_end].reshape(-1, N_STATES)[:] = x_ref     # (checked by _check_layout)
         if neighbours is not None:
             if lay.neighbours == 0:
                 raise ValueError("neighbours given, but this NMPC has no neighbour avoidance "
@@ -424,18 +451,23 @@ class OCP:
             index[block] = shift_stages(block)
         return index
 
+    @cached_property
+    def _shift_stage_index(self) -> np.ndarray:
+        """rows[index] are (N, ...) stage rows shifted by one stage, the last one doubled (:func:`shift_stages`)."""
+        return shift_stages(np.arange(self.horizon))
+
     def shift_w(self, w: np.ndarray) -> np.ndarray:
         """Decision vector (or bound multipliers) shifted by one stage, last stage doubled, (4.57)-(4.59)."""
-        return np.asarray(w, dtype=float)[self._shift_w_index]
+        return np.asarray(w, dtype=float).take(self._shift_w_index)
 
     def shift_lam_g(self, lam_g: np.ndarray) -> np.ndarray:
         """Constraint multipliers shifted by one stage (costates lambda_j -> lambda_{j+1}, tilt rows alike)."""
-        return np.asarray(lam_g, dtype=float)[self._shift_g_index]
+        return np.asarray(lam_g, dtype=float).take(self._shift_g_index)
 
     def shift(self, it: Iterate) -> Iterate:
         """The iterate shifted by one stage: the warm start of the next control period."""
         return Iterate(w=self.shift_w(it.w), lam_x=self.shift_w(it.lam_x), lam_g=self.shift_lam_g(it.lam_g),
-                       active=None if it.active is None else shift_stages(it.active))
+                       active=None if it.active is None else it.active.take(self._shift_stage_index, axis=0))
 
     def costates(self, lam_g: np.ndarray) -> np.ndarray:
         """Costates lambda_0..lambda_N (N+1, 12) of the multipliers of g (CasADi sign: lam = -lambda)."""

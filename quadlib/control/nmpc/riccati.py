@@ -10,16 +10,12 @@ CasADi's buffer interface.  ``python -m quadlib bench`` measures it against the 
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc.codegen import BufferedCall, compile_function
+from quadlib.control.nmpc.ocp import OCP, TILT_STATES, strided_view
 from quadlib.vehicle.model import N_INPUTS, N_STATES
-
-if TYPE_CHECKING:
-    from quadlib.control.nmpc.ocp import OCP
 
 
 class RiccatiKernel:
@@ -48,7 +44,10 @@ class RiccatiKernel:
 
     ``w``/``p``/``free``/``fix``/``lam`` are NumPy input buffers; ``w_new`` (= w + dw), ``costate``
     (N+1, 12), ``nu`` (N, 4) (minus the gradient of the Lagrangian w.r.t. U: the bound multipliers of the
-    fixed inputs, CasADi's sign convention) and ``cost`` (the objective at ``w_new``) are output buffers.
+    fixed inputs, CasADi's sign convention) and ``cost`` (the objective at ``w_new``: J_N of (4.42), its
+    slacks being 0) are output buffers; ``u_new`` (N, 4) and ``tilt_new`` (N, 2) are views of ``w_new``
+    (the U_j and the phi, theta of X_{j+1}).  ``w_new`` and ``costate`` are two parts of one buffer, so
+    that one pass checks them.
     """
 
     def __init__(self, ocp: OCP, exact_hessian: bool, jit: bool, tag: str) -> None:
@@ -146,17 +145,20 @@ class RiccatiKernel:
         self.w, self.p = np.zeros(lay.n_w), np.zeros(lay.n_p)
         self.free, self.fix = np.ones((N, nu)), np.zeros((N, nu))
         self.lam = np.zeros((N, nx))
-        self.w_new, self.costate, self.nu = np.zeros(lay.n_w), np.zeros((N + 1, nx)), np.zeros((N, nu))
-        self.cost = np.zeros(1)
+        self._checked = np.zeros(lay.n_w + (N + 1) * nx)           # [w_new, costate]: checked by __call__
+        self.w_new, self.costate = self._checked[:lay.n_w], self._checked[lay.n_w:].reshape(N + 1, nx)
+        self.nu, self.cost = np.zeros((N, nu)), np.zeros(1)
+        if list(TILT_STATES) != list(range(TILT_STATES[0], TILT_STATES[-1] + 1)):
+            raise AssertionError("RiccatiKernel: the tilt states are not consecutive states (tilt_new)")
+        self.u_new = strided_view(self.w_new, lay.u)
+        self.tilt_new = strided_view(self.w_new, lay.x[1:, TILT_STATES[0]:TILT_STATES[-1] + 1])
         self._call = BufferedCall(self.function, [self.w, self.p, self.free, self.fix]
                                   + ([self.lam] if exact_hessian else []),
                                   [self.w_new, self.costate, self.nu, self.cost])
 
     def __call__(self) -> bool:
-        """Solve with the current input buffers; ``True`` if the outputs are finite."""
-        if not self._call():
-            return False
-        return bool(np.isfinite(self.w_new).all() and np.isfinite(self.costate).all())
+        """Solve with the current input buffers; ``True`` if the outputs ``w_new`` and ``costate`` are finite."""
+        return self._call() and bool(np.isfinite(self._checked).all())
 
 
 def _chol_solve(M: ca.SX, rhs: ca.SX) -> tuple[ca.SX, ca.SX]:

@@ -47,6 +47,8 @@ class QPStep:
     status: str
     #: largest |phi|, |theta| of the new plan's X_1..X_N [rad] (NaN when not known)
     max_tilt: float = float("nan")
+    #: J_N of (4.42) at ``w`` when the QP solver computed it (the Riccati kernel), else ``None``
+    cost: float | None = None
 
 
 class SQPSolver:
@@ -76,6 +78,7 @@ class SQPSolver:
             N = ocp.horizon
             self._u_lo = np.tile(ocp.limits.u_min, (N, 1))
             self._u_hi = np.tile(ocp.limits.u_max, (N, 1))
+            self._u_lo_tol, self._u_hi_tol = self._u_lo - AS_TOL, self._u_hi + AS_TOL   # active-set tests
         #: Merit function of the line search of the converging SQP iterations.
         self.merit = MeritFunction(ocp, settings.jit)
         #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
@@ -122,9 +125,10 @@ class SQPSolver:
             w, lam_g, lam_x = warm.w, warm.lam_g, warm.lam_x
             active = warm.active if warm.active is not None else np.zeros((N, N_INPUTS), np.int8)
         newton = self.exact_hessian
-        self.merit.p[:] = p
+        if converge:                                     # the merit function is used by converging calls only
+            self.merit.p[:] = p
         qp_iter, status, converged, prev_step = 0, "not run", False, math.inf
-        step, mu, ok = 0, 0.0, False
+        step, mu, ok, known = 0, 0.0, False, None
         try:
             while step < max_steps:
                 step += 1
@@ -137,10 +141,11 @@ class SQPSolver:
                     self.stats["escalations"] += 1
                     converge = True                      # not converged: the backup solves this period
                     break
-                dw = qp.w - w
-                w_scale = 1.0 + float(np.max(np.abs(w)))
-                step_norm = float(np.max(np.abs(dw)))
-                alpha = 1.0
+                alpha, measured = 1.0, converge or newton
+                if measured:                             # the step's size: line search, contraction, convergence
+                    dw = qp.w - w
+                    w_scale = 1.0 + float(np.max(np.abs(w)))
+                    step_norm = float(np.max(np.abs(dw)))
                 if converge and step_norm > LS_FULL_STEP * w_scale:
                     f0, g0, df = self.merit(w, dw)
                     mu = penalty_parameter(mu, qp.lam_g)
@@ -153,13 +158,16 @@ class SQPSolver:
                     self.stats["backtracks"] += n_back
                 if alpha == 1.0:
                     w, lam_g = qp.w, qp.lam_g
+                    known = qp                           # w is the QP's point: its cost and tilt are known
                 else:
                     w, lam_g = w + alpha * dw, lam_g + alpha * (qp.lam_g - lam_g)
+                    known = None
                 lam_x, active = qp.lam_x, qp.active
                 if newton and step_norm > prev_step:        # no contraction: plain Gauss-Newton from here
                     newton = False
                     self.stats["newton_steps_rejected"] += 1
-                prev_step = step_norm
+                if measured:
+                    prev_step = step_norm
                 if converge and alpha == 1.0 and step_norm <= s.tol * w_scale:
                     converged = True
                     break
@@ -177,7 +185,9 @@ class SQPSolver:
             return BackendResult(False, "QP solver exception", 0, None, detail=str(error))
         if not ok:
             return BackendResult(False, status, step, None, qp_iterations=qp_iter)
-        return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter)
+        return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter,
+                             cost=None if known is None else known.cost,
+                             max_tilt=None if known is None else known.max_tilt)
 
     def _backup_solve(self, p: np.ndarray, x0: np.ndarray, start: Iterate | None) -> BackendResult:
         """Solve the NLP with the backup backend (built on first use) from ``start`` (or the cold guess)."""
@@ -203,19 +213,20 @@ class SQPSolver:
         ocp, lay = self.ocp, self.ocp.layout
         k.w[:] = w
         k.p[:] = p
-        U = w[lay.u]
         use_newton = newton and k.exact_hessian
         if k.exact_hessian:
             k.lam[:] = ocp.costates(lam_g)[1:] if use_newton else 0.0
-        active = active.copy()
+        owned = False                                        # `active` is still the caller's array
         n_qp = 0
         settled = False
         while n_qp < AS_MAX_SOLVES:
-            free = active == 0
-            if free.all():                                   # the usual case: no input on a bound
+            all_free = not active.any()
+            if all_free:                                     # the usual case: no input on a bound
                 k.free.fill(1.0)
                 k.fix.fill(0.0)
             else:
+                free = active == 0
+                U = w[lay.u]
                 k.free[:] = free
                 k.fix[:] = np.where(active < 0, self._u_lo - U, np.where(active > 0, self._u_hi - U, 0.0))
             n_qp += 1
@@ -227,24 +238,35 @@ class SQPSolver:
                     self.stats["newton_steps_rejected"] += 1
                     continue
                 return self._conic_step(w, p, lam_x, n_qp, allow_conic)
-            U_new = k.w_new[lay.u]
-            add_lo = free & (U_new < self._u_lo - AS_TOL)
-            add_hi = free & (U_new > self._u_hi + AS_TOL)
-            drop = ((active < 0) & (k.nu > AS_TOL)) | ((active > 0) & (k.nu < -AS_TOL))
-            if not (add_lo.any() or add_hi.any() or drop.any()):
-                settled = True
-                break
-            active[add_lo], active[add_hi], active[drop] = -1, 1, 0
+            U_new = k.u_new                                  # a view of k.w_new
+            if all_free:                                     # nothing to drop; every input may be added
+                add_lo, add_hi = U_new < self._u_lo_tol, U_new > self._u_hi_tol
+                if not (add_lo.any() or add_hi.any()):
+                    settled = True
+                    break
+                drop = None
+            else:
+                add_lo = free & (U_new < self._u_lo_tol)
+                add_hi = free & (U_new > self._u_hi_tol)
+                drop = ((active < 0) & (k.nu > AS_TOL)) | ((active > 0) & (k.nu < -AS_TOL))
+                if not (add_lo.any() or add_hi.any() or drop.any()):
+                    settled = True
+                    break
+            if not owned:
+                active, owned = active.copy(), True
+            active[add_lo], active[add_hi] = -1, 1
+            if drop is not None:
+                active[drop] = 0
         if not settled:
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
-        max_tilt = float(np.max(np.abs(k.w_new[ocp.tilt_index])))
+        max_tilt = float(np.abs(k.tilt_new).max())          # = ocp.max_tilt(k.w_new)
         if max_tilt > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active: the general QP
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
         lam_x_new = np.zeros(lay.n_w)
-        if not free.all():
+        if not all_free:
             lam_x_new[lay.u] = np.where(active != 0, k.nu, 0.0)
         return QPStep(True, k.w_new.copy(), lam_x_new, ocp.lam_g_of_costates(k.costate), active, n_qp,
-                      "QP solved (riccati)", max_tilt)
+                      "QP solved (riccati)", max_tilt, float(k.cost[0]))
 
     def _conic_step(self, w: np.ndarray, p: np.ndarray, lam_x: np.ndarray, n_before: int = 0,
                     allow: bool = True) -> QPStep:
@@ -267,7 +289,7 @@ class SQPSolver:
         lam_x_new, lam_a = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
         return QPStep(ok, w_new, lam_x_new, lam_a, ocp.active_from_multipliers(w_new, lam_x_new),
-                      n_before + max(n_qp, 0), status, float(np.max(np.abs(w_new[ocp.tilt_index]))))
+                      n_before + max(n_qp, 0), status, ocp.max_tilt(w_new))
 
     def describe(self) -> dict:
         out = {"qp_solver": self.settings.rti_qp_solver, "qp_stats": dict(self.stats)}
