@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc.codegen import BufferedCall, compile_function
-from quadlib.control.nmpc.ocp import OCP, TILT_STATES, strided_view
+from quadlib.control.nmpc.ocp import AS_TOL, OCP, TILT_STATES, strided_view
 from quadlib.vehicle.model import N_INPUTS, N_STATES
 
 
@@ -42,12 +42,14 @@ class RiccatiKernel:
     The tilt bounds (4.62) are not part of this QP: its step sets every tilt slack to 0, and the caller
     checks the new tilts (a step that violates them is solved by the general QP solver instead).
 
-    ``w``/``p``/``free``/``fix``/``lam`` are NumPy input buffers; ``w_new`` (= w + dw), ``costate``
-    (N+1, 12), ``nu`` (N, 4) (minus the gradient of the Lagrangian w.r.t. U: the bound multipliers of the
-    fixed inputs, CasADi's sign convention) and ``cost`` (the objective at ``w_new``: J_N of (4.42), its
-    slacks being 0) are output buffers; ``u_new`` (N, 4) and ``tilt_new`` (N, 2) are views of ``w_new``
-    (the U_j and the phi, theta of X_{j+1}).  ``w_new`` and ``costate`` are two parts of one buffer, so
-    that one pass checks them.
+    ``w``/``p``/``free``/``fix``/``lam`` are NumPy input buffers (``u_lower``/``u_upper``, the input bounds
+    (4.61) widened by ``AS_TOL``, constant ones); ``w_new`` (= w + dw), ``costate`` (N+1, 12), ``lam_g`` (the
+    multipliers of g of these costates, :meth:`~quadlib.control.nmpc.ocp.OCP.lam_g_of_costates`), ``nu`` (N, 4)
+    (minus the gradient of the Lagrangian w.r.t. U: the bound multipliers of the fixed inputs, CasADi's sign
+    convention), ``cost`` (the objective at ``w_new``: J_N of (4.42), its slacks being 0), ``max_tilt``
+    (:meth:`~quadlib.control.nmpc.ocp.OCP.max_tilt` of ``w_new``) and ``beyond`` (how many inputs of
+    ``w_new`` lie below ``u_lower`` or above ``u_upper``) are output buffers, ``u_new`` (N, 4) a view of the
+    U_j of ``w_new``.  ``w_new`` and ``lam_g`` are two parts of one buffer, so that one pass checks them.
     """
 
     def __init__(self, ocp: OCP, exact_hessian: bool, jit: bool, tag: str) -> None:
@@ -134,10 +136,18 @@ class RiccatiKernel:
         dx0 = ocp.parameters(Pp)[0] - X[:, 0]                        # linearised (4.49), first row
         f_args = [dx0, Am, Bm_, dm, KKm, acc_in, X[:, :N], U, XR] + ([b_out[6][:, rev]] if exact_hessian else [])
         DXn, DU, LAMn, NU = forward.mapaccum(f"{tag}_fwN", N)(*f_args)
-        W_new = ocp.join(X + ca.horzcat(dx0, DXn), U + DU, ca.MX.zeros(S.shape))   # tilt slacks -> 0
+        X_new, U_new = X + ca.horzcat(dx0, DXn), U + DU
+        W_new = ocp.join(X_new, U_new, ca.MX.zeros(S.shape))            # tilt slacks -> 0
         costate = ca.horzcat(ca.mtimes(P0, dx0) + p0, LAMn)
-        m_ins = [W, Pp, FREE, FIX] + ([LAM] if exact_hessian else [])
-        fn = ca.Function(tag, m_ins, [W_new, ca.vec(costate), ca.vec(NU), ocp.objective(W_new, Pp)])
+        # what the caller tests next, computed here while the numbers are at hand (the same operations as in NumPy):
+        lam_g = ca.MX.zeros(lay.n_g, 1)                                # ocp.lam_g_of_costates(costate)
+        lam_g[lay.costate.ravel().tolist()] = -ca.vec(costate)
+        max_tilt = ca.mmax(ca.fabs(X_new[list(TILT_STATES), 1:]))        # ocp.max_tilt(W_new)
+        LO, HI = ca.MX.sym("lower", nu * N), ca.MX.sym("upper", nu * N)   # the bounds -+ AS_TOL
+        beyond = ca.sum1(ca.sum2((U_new < ca.reshape(LO, nu, N)) + (U_new > ca.reshape(HI, nu, N))))
+        m_ins = [W, Pp, FREE, FIX, LO, HI] + ([LAM] if exact_hessian else [])
+        fn = ca.Function(tag, m_ins, [W_new, ca.densify(lam_g), ca.vec(costate), ca.vec(NU), ocp.objective(W_new, Pp),
+                                      max_tilt, beyond])
         self.instructions = {"backward_stage": backward.n_instructions(), "forward_stage": forward.n_instructions()}
         self.function, self.how = compile_function(fn) if jit else (fn, "vm: jit=False")
 
@@ -145,19 +155,21 @@ class RiccatiKernel:
         self.w, self.p = np.zeros(lay.n_w), np.zeros(lay.n_p)
         self.free, self.fix = np.ones((N, nu)), np.zeros((N, nu))
         self.lam = np.zeros((N, nx))
-        self._checked = np.zeros(lay.n_w + (N + 1) * nx)           # [w_new, costate]: checked by __call__
-        self.w_new, self.costate = self._checked[:lay.n_w], self._checked[lay.n_w:].reshape(N + 1, nx)
-        self.nu, self.cost = np.zeros((N, nu)), np.zeros(1)
-        if list(TILT_STATES) != list(range(TILT_STATES[0], TILT_STATES[-1] + 1)):
-            raise AssertionError("RiccatiKernel: the tilt states are not consecutive states (tilt_new)")
+        self.u_lower = np.tile(ocp.limits.u_min, (N, 1)) - AS_TOL           # constant inputs
+        self.u_upper = np.tile(ocp.limits.u_max, (N, 1)) + AS_TOL
+        self._checked = np.zeros(lay.n_w + lay.n_g)                     # [w_new, lam_g]: checked by __call__
+        self.w_new, self.lam_g = self._checked[:lay.n_w], self._checked[lay.n_w:]
+        self.costate, self.nu = np.zeros((N + 1, nx)), np.zeros((N, nu))
+        self.cost, self.max_tilt, self.beyond = np.zeros(1), np.zeros(1), np.zeros(1)
         self.u_new = strided_view(self.w_new, lay.u)
-        self.tilt_new = strided_view(self.w_new, lay.x[1:, TILT_STATES[0]:TILT_STATES[-1] + 1])
-        self._call = BufferedCall(self.function, [self.w, self.p, self.free, self.fix]
+        self._call = BufferedCall(self.function, [self.w, self.p, self.free, self.fix, self.u_lower, self.u_upper]
                                   + ([self.lam] if exact_hessian else []),
-                                  [self.w_new, self.costate, self.nu, self.cost])
+                                  [self.w_new, self.lam_g, self.costate, self.nu, self.cost, self.max_tilt,
+                                   self.beyond])
 
     def __call__(self) -> bool:
-        """Solve with the current input buffers; ``True`` if the outputs ``w_new`` and ``costate`` are finite."""
+        """Solve with the current input buffers; ``True`` if the outputs ``w_new`` and ``lam_g`` (so ``costate``) are
+        finite."""
         return self._call() and bool(np.isfinite(self._checked).all())
 
 

@@ -78,7 +78,6 @@ class SQPSolver:
             N = ocp.horizon
             self._u_lo = np.tile(ocp.limits.u_min, (N, 1))
             self._u_hi = np.tile(ocp.limits.u_max, (N, 1))
-            self._u_lo_tol, self._u_hi_tol = self._u_lo - AS_TOL, self._u_hi + AS_TOL   # active-set tests
         #: Merit function of the line search of the converging SQP iterations.
         self.merit = MeritFunction(ocp, settings.jit)
         #: QP statistics of the run: Riccati solves, general-QP fallbacks, rejected Newton steps, line-search
@@ -238,16 +237,17 @@ class SQPSolver:
                     self.stats["newton_steps_rejected"] += 1
                     continue
                 return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+            if all_free and k.beyond[0] == 0:               # nothing to drop, nothing to add
+                settled = True
+                break
             U_new = k.u_new                                  # a view of k.w_new
-            if all_free:                                     # nothing to drop; every input may be added
-                add_lo, add_hi = U_new < self._u_lo_tol, U_new > self._u_hi_tol
-                if not (add_lo.any() or add_hi.any()):
-                    settled = True
-                    break
+            add_lo = U_new < k.u_lower                       # (u_lower = u_min - AS_TOL)
+            add_hi = U_new > k.u_upper
+            if all_free:
                 drop = None
             else:
-                add_lo = free & (U_new < self._u_lo_tol)
-                add_hi = free & (U_new > self._u_hi_tol)
+                add_lo &= free
+                add_hi &= free
                 drop = ((active < 0) & (k.nu > AS_TOL)) | ((active > 0) & (k.nu < -AS_TOL))
                 if not (add_lo.any() or add_hi.any() or drop.any()):
                     settled = True
@@ -259,14 +259,14 @@ class SQPSolver:
                 active[drop] = 0
         if not settled:
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
-        max_tilt = float(np.abs(k.tilt_new).max())          # = ocp.max_tilt(k.w_new)
+        max_tilt = float(k.max_tilt[0])                      # = ocp.max_tilt(k.w_new)
         if max_tilt > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active: the general QP
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
         lam_x_new = np.zeros(lay.n_w)
         if not all_free:
             lam_x_new[lay.u] = np.where(active != 0, k.nu, 0.0)
-        return QPStep(True, k.w_new.copy(), lam_x_new, ocp.lam_g_of_costates(k.costate), active, n_qp,
-                      "QP solved (riccati)", max_tilt, float(k.cost[0]))
+        return QPStep(True, k.w_new.copy(), lam_x_new, k.lam_g.copy(), active, n_qp, "QP solved (riccati)",
+                      max_tilt, float(k.cost[0]))
 
     def _conic_step(self, w: np.ndarray, p: np.ndarray, lam_x: np.ndarray, n_before: int = 0,
                     allow: bool = True) -> QPStep:
