@@ -53,6 +53,7 @@ class BackendResult:
     only), ``detail`` an exception message or what went wrong (empty for a normal solve).  ``cost`` (J_N of
     (4.42)) and ``max_tilt`` (largest |phi|, |theta| of X_1..X_N [rad]) of the iterate's ``w``, when the backend
     computed them already (the Riccati kernel of the RTI/SQP backends); ``None``: the core computes them.
+    ``finite``: the backend has checked that every number of the iterate is finite (``False``: the core checks).
     """
 
     success: bool
@@ -63,6 +64,7 @@ class BackendResult:
     detail: str = ""
     cost: float | None = None
     max_tilt: float | None = None
+    finite: bool = False
 
 
 class Backend(ABC):

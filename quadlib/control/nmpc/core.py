@@ -317,7 +317,7 @@ class NMPC:
         cost = float("nan")
         if res.success and it is not None:                # the backend's J_N of it.w if it has one (the same number)
             cost = self.ocp.cost(it.w, p) if res.cost is None else res.cost
-        if not (res.success and _finite(it) and math.isfinite(cost)):
+        if not (res.success and (res.finite and it is not None or _finite(it)) and math.isfinite(cost)):
             return self._fallback(shifted, x0, res, t_start)
         self.iterate = it
         sol = self._solution(it.w, True, res, t_start, cost, max_tilt=res.max_tilt)

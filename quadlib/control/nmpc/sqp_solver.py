@@ -49,6 +49,8 @@ class QPStep:
     max_tilt: float = float("nan")
     #: J_N of (4.42) at ``w`` when the QP solver computed it (the Riccati kernel), else ``None``
     cost: float | None = None
+    #: every number of ``w``, ``lam_x``, ``lam_g`` has been checked finite (``False``: not checked)
+    finite: bool = False
 
 
 class SQPSolver:
@@ -157,7 +159,7 @@ class SQPSolver:
                     self.stats["backtracks"] += n_back
                 if alpha == 1.0:
                     w, lam_g = qp.w, qp.lam_g
-                    known = qp                           # w is the QP's point: its cost and tilt are known
+                    known = qp                           # the QP's point: its cost, tilt, finiteness are known
                 else:
                     w, lam_g = w + alpha * dw, lam_g + alpha * (qp.lam_g - lam_g)
                     known = None
@@ -186,7 +188,8 @@ class SQPSolver:
             return BackendResult(False, status, step, None, qp_iterations=qp_iter)
         return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter,
                              cost=None if known is None else known.cost,
-                             max_tilt=None if known is None else known.max_tilt)
+                             max_tilt=None if known is None else known.max_tilt,
+                             finite=known is not None and known.finite)
 
     def _backup_solve(self, p: np.ndarray, x0: np.ndarray, start: Iterate | None) -> BackendResult:
         """Solve the NLP with the backup backend (built on first use) from ``start`` (or the cold guess)."""
@@ -263,10 +266,12 @@ class SQPSolver:
         if max_tilt > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active: the general QP
             return self._conic_step(w, p, lam_x, n_qp, allow_conic)
         lam_x_new = np.zeros(lay.n_w)
+        finite = True                                        # k() checked w_new and lam_g; lam_x_new is 0 ...
         if not all_free:
             lam_x_new[lay.u] = np.where(active != 0, k.nu, 0.0)
+            finite = bool(np.isfinite(lam_x_new).all())      # ... except at the active bounds
         return QPStep(True, k.w_new.copy(), lam_x_new, k.lam_g.copy(), active, n_qp, "QP solved (riccati)",
-                      max_tilt, float(k.cost[0]))
+                      max_tilt, float(k.cost[0]), finite)
 
     def _conic_step(self, w: np.ndarray, p: np.ndarray, lam_x: np.ndarray, n_before: int = 0,
                     allow: bool = True) -> QPStep:
