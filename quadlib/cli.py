@@ -66,9 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("what", nargs="?", choices=("all", "ga"), default="all", help="which benchmark")
     bench.add_argument("--quick", action="store_true", help="short benchmark for CI")
     bench.add_argument("--output", type=Path, default=None, help="JSON file (default results/bench.json)")
-    bench.add_argument("--only", choices=("study", "formation"), default=None,
+    bench.add_argument("--only", choices=("study", "formation", "solve"), default=None,
                        help="run only this section and update it in the JSON file (study: runs/s serial vs Dask; "
-                            "formation: the formation engine's speed, 3 and 20 agents)")
+                            "formation: the formation engine's speed, 3 and 20 agents; solve: one NMPC solve "
+                            "against its Riccati kernel call)")
     study = sub.add_parser("study", help="run a named parameter study on Dask (rows in a Parquet store)")
     study.add_argument("name", nargs="?", help="study name (--list shows them)")
     study.add_argument("--quick", action="store_true", help="the study's quick size (CI)")
@@ -97,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
             from quadlib.reproduction.bench_formation import main as formation_main
 
             return formation_main(quick=args.quick, output=args.output)
+        if args.only == "solve":
+            from quadlib.reproduction.bench_solve import main as solve_main
+
+            return solve_main(quick=args.quick, output=args.output)
         from quadlib.reproduction.bench import main as bench_main
         from quadlib.reproduction.bench import main_ga
 

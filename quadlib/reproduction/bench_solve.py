@@ -35,6 +35,8 @@ FULL = {"horizon": 100, "warm_periods": 40, "calls": 200, "rounds": 15}
 QUICK = {"horizon": 20, "warm_periods": 5, "calls": 20, "rounds": 3}
 #: Control period [s] (Table 4.4, the benchmarks' BENCH_DT).
 DT = 0.05
+#: Thesis formation runs per worker of :func:`compare_checkouts` (the best one counts).
+FORMATION_REPEATS = 3
 
 log = logging.getLogger(__name__)
 
@@ -106,9 +108,9 @@ def _worker(out: Path, quick: bool) -> None:
     """One measurement of this process's quadlib (see :func:`compare_checkouts`), written to ``out`` (.json + .npz)."""
     import quadlib
 
-    cfg = QUICK if quick else FULL
-    _thesis_formation(0.5 if quick else 10.0)           # warm-up: builds, JIT files, lazily made functions
-    formation = _thesis_formation(0.5 if quick else 10.0)
+    cfg, t_final = (QUICK, 0.5) if quick else (FULL, 10.0)
+    _thesis_formation(t_final)                          # warm-up: builds, JIT files, lazily made functions
+    formation = min((_thesis_formation(t_final) for _ in range(FORMATION_REPEATS)), key=lambda r: r.wall_time_s)
     res = {"quadlib": str(Path(quadlib.__file__).parent), "formation_loop_s": float(formation.wall_time_s),
            "formation_solve_ms": 1e3 * float(np.nanmean(formation.solve_time)), **benchmark_solve(**cfg)}
     np.savez(out.with_suffix(".npz"), x=formation.x, u=formation.u, cost=formation.solve_cost)
@@ -138,9 +140,8 @@ def compare_checkouts(other: Path, rounds: int = 5, quick: bool = False) -> dict
                     arrays.setdefault(name, {k: data[k] for k in data.files})
         if not all(Path(run["quadlib"]) == root / "quadlib" for name, root in sides.items() for run in runs[name]):
             raise RuntimeError("a worker did not import the quadlib of its checkout")
-    best = {name: {"formation_loop_s": min(r["formation_loop_s"] for r in rs), "solve_us": min(r["solve_us"] for r in rs),
-                   "kernel_us": min(r["kernel_us"] for r in rs), "overhead_us": min(r["overhead_us"] for r in rs)}
-            for name, rs in runs.items()}
+    keys = ("formation_loop_s", "formation_solve_ms", "solve_us", "kernel_us", "overhead_us")
+    best = {name: {key: min(r[key] for r in rs) for key in keys} for name, rs in runs.items()}
     a, b = arrays["this"], arrays["other"]
     difference = {k: float(np.nanmax(np.abs(a[k] - b[k]))) if a[k].shape == b[k].shape else float("inf") for k in a}
     return {"this": str(here), "other": str(other), "rounds": int(rounds), "best": best, "runs": runs,
@@ -201,6 +202,11 @@ def _cli(argv=None) -> int:
     if args.against is None:
         return main(quick=args.quick)
     res = compare_checkouts(args.against, args.rounds, args.quick)
+    for name, rs in res["runs"].items():
+        for r in rs:
+            log.info(f"{name:5s} {r['quadlib']}: formation loop {r['formation_loop_s']:.3f} s (NMPC solve "
+                     f"{r['formation_solve_ms']:.3f} ms per agent and period), solve {r['solve_us']:.1f} us, kernel "
+                     f"{r['kernel_us']:.1f} us, load {r['load_average'][0]:.2f}")
     log.info(json.dumps({k: v for k, v in res.items() if k != "runs"}, indent=2))
     return 0 if res["bit_identical"] else 1
 
