@@ -29,8 +29,9 @@ def test_quick_main_writes_valid_json_atomically(quick_run):
     m = data["machine"]
     assert m["cpu_count"] >= 1 and m["casadi"] and "load_average_end" in m
     assert data["long_run"] == {"skipped": "quick mode"}
-    for name in ("single", "formation", "ga"):
+    for name in ("single", "formation", "ga", "solve_overhead"):
         assert "error" not in data[name], data[name]
+    assert data["solve_overhead"]["identical_repeats"] is True                # quadlib.reproduction.bench_solve
 
 
 def test_quick_single_section_compares_every_variant_with_ipopt(quick_run):

@@ -16,6 +16,8 @@ which prints tables and writes ``results/bench.json``.
 * :func:`benchmark_long_run` -- a 10-minute simulated PD formation flight with EKFs: no numerical blow-up,
   memory (resident set size before/after, peak).
 * :func:`benchmark_warm_start` -- iterations and solve times with and without the warm start (4.57)-(4.59).
+* :mod:`quadlib.reproduction.bench_solve` -- one default-backend ``NMPC.solve`` against its Riccati kernel call (the
+  Python overhead of a solve; ``python -m quadlib bench --only solve``).
 * :func:`benchmark_study` -- study throughput (runs/s): the same formation runs serially in this process and on
   a 2-worker Dask LocalCluster (``python -m quadlib bench --only study`` updates only this section).
 
@@ -499,8 +501,9 @@ def main(quick: bool = False, output: Path | None = None) -> int:
         res["study"] = {"skipped": "quick mode (python -m quadlib bench --only study --quick)"}
     else:
         ok &= _section(res, "study", benchmark_study, **STUDY_FULL)
-    from quadlib.reproduction import bench_formation                     # formation speed (issue 15)
+    from quadlib.reproduction import bench_formation, bench_solve        # formation speed (issue 15)
     ok &= bench_formation.run_section(res, quick)
+    ok &= bench_solve.run_section(res, quick)
     if "backends" in res["single"]:
         res["targets"] = evaluate_targets(res["single"], res["formation"], default_backend)
     res["machine"]["load_average_end"] = list(os.getloadavg())
@@ -508,6 +511,7 @@ def main(quick: bool = False, output: Path | None = None) -> int:
     _print_tables(res)
     _print_study(res)
     bench_formation.print_section(res["formation_speed"])
+    bench_solve.print_section(res["solve_overhead"])
     log.info(f"\nwrote {path}")
     return 0 if ok else 1
 
