@@ -443,3 +443,39 @@ def test_benchmark_single_returns_plain_json():
         assert row["rms_position_diff_vs_ipopt_m"] < 1e-3, name
     assert out["backends"]["ipopt"]["rms_position_diff_vs_ipopt_m"] == 0.0
     assert out["backends"]["rti"]["max_iterations"] == 1
+
+
+# --- the reference evaluated ahead (HorizonTable) -------------------------------------------------------------
+
+def test_a_tabulated_reference_gives_the_same_horizons_and_falls_back_off_the_grid():
+    """HorizonTable: every horizon t_k + jT of the sample grid equals the reference evaluated for that call alone
+    (bit for bit, across block boundaries); times off the grid go to the reference itself."""
+    from quadlib.control.nmpc.controller import HorizonTable
+    ref, dt, N = chapter4_reference(), 0.05, 30
+    offsets, t = dt * np.arange(N + 1), dt * np.arange(201)
+    calls = []
+
+    class Counting:
+        def states(self, times):
+            calls.append(np.shape(times))
+            return ref.states(times)
+    table = HorizonTable(Counting(), t, offsets, block=64)
+    for tk in t:
+        np.testing.assert_array_equal(table.states(float(tk) + offsets), ref.states(float(tk) + offsets))
+    assert calls == [(64, N + 1)] * 3 + [(9, N + 1)]           # 201 periods, four blocks
+    off_grid = 0.0123 + offsets
+    np.testing.assert_array_equal(table.states(off_grid), ref.states(off_grid))
+    assert calls[-1] == (N + 1,)
+
+
+def test_the_closed_loop_tabulates_the_reference_and_a_new_reference_drops_the_table():
+    ref = chapter4_reference()
+    nmpc = NMPC(NMPCSettings(horizon=10))
+    ctrl = NMPCController(nmpc, ref)
+    tabulated = run_closed_loop(ctrl, ref, x0_chapter4(), 1.0, 0.05)
+    assert ctrl._table is not None
+    ctrl.reference = ref
+    assert ctrl._table is None
+    plain = run_closed_loop(ctrl, chapter4_reference(), x0_chapter4(), 1.0, 0.05)   # another object: no table
+    assert ctrl._table is None
+    np.testing.assert_array_equal(tabulated.x, plain.x)

@@ -236,9 +236,24 @@ def error_model(e, offset, v_leader_body, psidot_leader, yaw_offset=0.0,
 
     For planar offsets the first three rows are returned; ``offset_rate = None`` is exactly (5.23).
     """
+    e = np.asarray(e, float)
+    a = _drift(e, offset, v_leader_body, psidot_leader, offset_rate)
+    dim = a.shape[-1] - 1
+    rel = e[..., E.EPSI] + np.asarray(yaw_offset, float)
+    c, s = np.cos(rel), np.sin(rel)
+    b = np.zeros(c.shape + (dim + 1, dim + 1))
+    b[..., 0, 0], b[..., 0, 1] = -c, s                           # (5.24)
+    b[..., 1, 0], b[..., 1, 1] = -s, -c
+    b[..., 2, 2] = 1.0
+    if dim == 3:
+        b[..., 3, 3] = -1.0
+    return a, b
+
+
+def _drift(e: np.ndarray, offset, v_leader_body, psidot_leader, offset_rate) -> np.ndarray:
+    """A_i(e_i) of :func:`error_model` (validated shapes), (..., 3) planar or (..., 4) 3D."""
     lam_d = np.asarray(offset, float)
     dim = _offset_dim("offset", lam_d)
-    e = np.asarray(e, float)
     vl = np.asarray(v_leader_body, float)
     _check_last("e", e, dim + 1, dim)
     _check_last("v_leader_body", vl, dim, dim)
@@ -254,16 +269,7 @@ def error_model(e, offset, v_leader_body, psidot_leader, yaw_offset=0.0,
         rows[0], rows[1] = rows[0] + rate[..., 0], rows[1] + rate[..., 1]   # feed-forward d lambda^d/dt
         if dim == 3:
             rows[3] = rows[3] + rate[..., 2]
-    a = np.stack(np.broadcast_arrays(*rows), axis=-1)
-    rel = e[..., E.EPSI] + np.asarray(yaw_offset, float)
-    c, s = np.cos(rel), np.sin(rel)
-    b = np.zeros(c.shape + (dim + 1, dim + 1))
-    b[..., 0, 0], b[..., 0, 1] = -c, s                           # (5.24)
-    b[..., 1, 0], b[..., 1, 1] = -s, -c
-    b[..., 2, 2] = 1.0
-    if dim == 3:
-        b[..., 3, 3] = -1.0
-    return a, b
+    return np.stack(np.broadcast_arrays(*rows), axis=-1)
 
 
 def error_model_B_inverse(e, yaw_offset=0.0) -> np.ndarray:
@@ -301,7 +307,7 @@ def formation_velocity(e, offset, v_leader_body, psidot_leader, K=None, yaw_offs
     """
     e = np.asarray(e, float)
     k_diag = np.ones(e.shape[-1]) if K is None else np.asarray(K, float)
-    a, _ = error_model(e, offset, v_leader_body, psidot_leader, yaw_offset, offset_rate)
+    a = _drift(e, offset, v_leader_body, psidot_leader, offset_rate)                 # A_i(e_i) of (5.23)
     _check_last("K", k_diag, e.shape[-1], np.shape(offset)[-1])
     rhs = -a - k_diag * e
     if e.shape[-1] == N_ERRORS:

@@ -115,34 +115,72 @@ def follower_reference_horizon(leader_prediction, x_follower, offset, dt: float,
     if pred.ndim != 2 or pred.shape[1] != N_STATES or pred.shape[0] < 2:
         raise ValueError(f"leader_prediction must have shape (N+1, 12) with N >= 1, got {pred.shape}")
     xf = finite_array("x_follower", x_follower, (N_STATES,))
-    n1 = pred.shape[0]
-    lam_d, rate, k_diag = _offsets_and_gains(offset, offset_rate, K, n1)
+    lam_d, rate, k_diag = _offsets_and_gains(offset, offset_rate, K, pred.shape[0])
+    return _roll_out(pred, xf, lam_d, rate, k_diag, positive("dt", dt), finite_scalar("yaw_offset", yaw_offset))
+
+
+def follower_reference_horizons(leader_predictions, x_followers, offsets, dt: float, K, yaw_offsets,
+                                offset_rates=None) -> ReferenceHorizon:
+    """:func:`follower_reference_horizon` for F followers at once (one formation's followers in one period).
+
+    ``leader_predictions`` (F, N+1, 12) (each follower's copy of P_{L,X}(k): link faults may give one of them
+    the naive prediction), ``x_followers`` (F, 12), ``offsets`` (F, 2|3) constant or (F, N+1, 2|3), ``K``
+    (F, 3|4), ``yaw_offsets`` (F,), ``offset_rates`` the shape of ``offsets`` or ``None``.  Returns a
+    :class:`ReferenceHorizon` whose arrays have the leading axis F; row i is exactly what
+    :func:`follower_reference_horizon` gives follower i (tested).
+    """
+    pred = finite_array("leader_predictions", leader_predictions)
+    if pred.ndim != 3 or pred.shape[2] != N_STATES or pred.shape[1] < 2:
+        raise ValueError(f"leader_predictions must have shape (F, N+1, 12) with N >= 1, got {pred.shape}")
+    n_f, n1 = pred.shape[:2]
+    xf = finite_array("x_followers", x_followers, (n_f, N_STATES))
+    lam_d = finite_array("offsets", offsets)
+    if lam_d.shape not in ((n_f, 2), (n_f, 3), (n_f, n1, 2), (n_f, n1, 3)):
+        raise ValueError(f"offsets must have shape (F, 2|3) or (F, N+1, 2|3) = ({n_f}, [{n1},] 2|3), "
+                         f"got shape {lam_d.shape}")
+    rate = None if offset_rates is None else finite_array("offset_rates", offset_rates, lam_d.shape)
     dim = lam_d.shape[-1]
-    dt = positive("dt", dt)
-    yaw_offset = finite_scalar("yaw_offset", yaw_offset)
+    k_diag = finite_array("K", K, (n_f, dim + 1))
+    if np.any(k_diag <= 0):
+        raise ValueError(f"K must have positive entries, got {K!r}")
+    yaw = finite_array("yaw_offsets", yaw_offsets, (n_f,))
+    return _roll_out(pred, xf, lam_d, rate, k_diag, positive("dt", dt), yaw)
+
+
+def _roll_out(pred, xf, lam_d, rate, k_diag, dt: float, yaw_offset) -> ReferenceHorizon:
+    """Steps 1-5 of :func:`follower_reference_horizon` on validated arrays with any leading batch axes:
+    ``pred`` (..., N+1, 12), ``xf`` (..., 12), ``lam_d``/``rate`` (..., d) constant or (..., N+1, d), ``k_diag``
+    (..., d+1), ``yaw_offset`` (...)."""
+    n1, dim = pred.shape[-2], lam_d.shape[-1]
+    constant = lam_d.ndim == xf.ndim
+    over_horizon = (lambda a: None if a is None else np.asarray(a)[..., None, :]) if constant else (lambda a: a)
+    lam_h, rate_h = over_horizon(lam_d), over_horizon(rate)            # (..., 1 or N+1, d)
+    k_h = k_diag[..., None, :]
+    yaw = np.asarray(yaw_offset, float)
+    yaw_h = yaw[..., None]
 
     v_l, psidot_l = leader_velocity(pred, dim)                                       # (5.61)
-    e0 = formation_error(pred[0], xf, lam_d if lam_d.ndim == 1 else lam_d[0], yaw_offset)   # (5.14)-(5.16)
+    e0 = formation_error(pred[..., 0, :], xf, lam_d if constant else lam_d[..., 0, :], yaw)   # (5.14)-(5.16)
     # (5.62) with v := v^ref of (5.63) is e(k+j+1) = e(k+j) + T (-K e(k+j)), so e(k+j) = (I - T K)^j e(k):
     # the closed form of the roll-out (tests compare it with iterating (5.62) literally)
-    errors = e0 * (1.0 - dt * k_diag) ** np.arange(n1)[:, None]
-    v_body = formation_velocity(errors, lam_d, v_l, psidot_l, k_diag, yaw_offset, rate)   # (5.63), all j at once
+    errors = e0[..., None, :] * (1.0 - dt * k_h) ** np.arange(n1)[:, None]
+    v_body = formation_velocity(errors, lam_h, v_l, psidot_l, k_h, yaw_h, rate_h)     # (5.63), all j at once
 
-    psi_l = pred[:, State.PSI]
-    psi_f = psi_l + yaw_offset + errors[:, E.EPSI]
-    position = desired_position(pred, lam_d)                                         # (5.64)
+    psi_l = pred[..., State.PSI]
+    psi_f = psi_l + yaw_h + errors[..., E.EPSI]
+    position = desired_position(pred, lam_h)                                         # (5.64)
     velocity = body_velocity_reference_to_earth(v_body, psi_f)                       # (5.63) -> earth
-    ref = np.zeros((n1, N_STATES))
-    ref[:, [State.X, State.Y]] = position[:, :2]
-    ref[:, [State.XDOT, State.YDOT]] = velocity[:, :2]
+    ref = np.zeros(pred.shape)
+    ref[..., [State.X, State.Y]] = position[..., :2]
+    ref[..., [State.XDOT, State.YDOT]] = velocity[..., :2]
     if dim == 2:
-        ref[:, State.Z] = pred[:, State.Z]
-        ref[:, State.ZDOT] = pred[:, State.ZDOT]
+        ref[..., State.Z] = pred[..., State.Z]
+        ref[..., State.ZDOT] = pred[..., State.ZDOT]
     else:
-        ref[:, State.Z] = position[:, 2]
-        ref[:, State.ZDOT] = velocity[:, 2]
-    ref[:, State.PSI] = psi_l + yaw_offset
-    ref[:, State.R] = v_body[:, V.PSIDOT]
+        ref[..., State.Z] = position[..., 2]
+        ref[..., State.ZDOT] = velocity[..., 2]
+    ref[..., State.PSI] = psi_l + yaw_h
+    ref[..., State.R] = v_body[..., V.PSIDOT]
     return ReferenceHorizon(states=ref, v_body=v_body, errors=errors)
 
 

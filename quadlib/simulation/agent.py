@@ -12,20 +12,23 @@ refreshes (``guidance.update(k, t, x_feedback)``) just before the controller act
 
 Per control period ``k`` (time ``t_k = k dt``), :meth:`Fleet.step`:
 
-1. sense (every agent, in order): with a noise model, measure ``z_k = h_mes(x_k) + v_k``, apply the
-   measurement faults and let the estimator fuse it (``estimator.update``); the feedback state is the estimate
-   (with an estimator) or the true state;
-2. act (same agent, before the next one senses): refresh the guidance, ``u_k = controller(t_k, feedback)``,
-   apply the input faults between the command and the plant;
+1. sense (every agent): with a noise model, measure ``z_k = h_mes(x_k) + v_k``, apply the measurement faults
+   and let the estimator fuse it (``estimator.update``); the feedback state is the estimate (with an estimator)
+   or the true state;
+2. act: first the agents without guidance (a formation's leader), then the guided ones (its followers) in
+   order: refresh the guidance, ``u_k = controller(t_k, feedback)``, apply the input faults between the command
+   and the plant.  With batching on, the followers' guidances are refreshed together in one call
+   (``update_all`` of their guidance class) before they act;
 3. plant: every agent's plant moves to ``x_{k+1}`` (RK4 sub-steps, zero-order hold; the agents are identical,
    so one batched call), under its wind force of the period if the run has wind
    (:mod:`quadlib.simulation.disturbance`; the force enters (3.10) as F / m of the PLANT's mass);
 4. predict (every agent): process noise, then the estimator predicts with the COMMAND ``u_k`` (it does not
    know about actuator faults).
 
-With one EKF per agent of one tuning (a formation with estimators) the fleet batches the filters: every agent
-measures first, one call fuses all measurements (step 1), and one call predicts for all (step 4); an agent's
-measurement depends on its own state and generator only, so the numbers are those of the order above.
+With one EKF per agent of one tuning (a formation with estimators) the fleet batches the filters: one call fuses
+all measurements (step 1), and one call predicts for all (step 4).  An agent's measurement depends on its own
+state and generator only, and a guidance on the feedback states of the period, so batching gives the numbers of
+stepping every agent and every guidance on its own (tested; :func:`unbatched` turns batching off).
 
 Random numbers: each agent draws its measurement and process noise from its own generator only; its wind gusts
 (and random faults) from child streams spawned from it, so the noise draws do not depend on them.
@@ -207,14 +210,13 @@ class Agent:
             self.feedback = self.state
         return self.feedback
 
-    def act(self, k: int, t: float, fused: bool = False) -> np.ndarray:
-        """Steps 1-2 at control step ``k``, time ``t`` [s]: sense, guidance, control, input faults, record.
-
-        Returns the input the plant receives.  ``fused``: as in :meth:`sense`.
-        """
+    def act(self, k: int, t: float, guided: bool = False) -> np.ndarray:
+        """Step 2 at control step ``k``, time ``t`` [s], after :meth:`sense`: guidance, control, input faults,
+        record.  Returns the input the plant receives.  ``guided``: the fleet has refreshed the guidance already
+        (its batched guidance update)."""
         tr, controller = self.trace, self.controller
-        x_fb = self.sense(k, fused)
-        if self.guidance is not None:
+        x_fb = self.feedback
+        if self.guidance is not None and not guided:
             self.guidance.update(k, t, x_fb)
         u = controller(t, x_fb)
         self.command = u
@@ -253,8 +255,8 @@ _BATCHING = contextvars.ContextVar("quadlib_fleet_batching", default=True)
 
 @contextlib.contextmanager
 def unbatched() -> Iterator[None]:
-    """Within this block a new :class:`Fleet` steps every agent's filter on its own (the baseline of the
-    benchmark and of the tests that compare the batched step with it)."""
+    """Within this block a new :class:`Fleet` steps every agent's filter and guidance on its own (the baseline
+    of the benchmark and of the tests that compare the batched step with it)."""
     token = _BATCHING.set(False)
     try:
         yield
@@ -297,12 +299,35 @@ class Fleet:
         self.filters.update(np.stack([a.measure(k) for a in self.agents]))
         return True
 
+    def _act(self, k: int, t: float) -> list[np.ndarray]:
+        """Step 2: the agents without guidance (the leader) act first, then the guided ones (the followers) in
+        order, after one batched update of all their guidances (batching on and one guidance type providing
+        ``update_all``) or each refreshing its own; returns the inputs in the agents' order."""
+        agents = self.agents
+        guided = [i for i, a in enumerate(agents) if a.guidance is not None]
+        if not guided:
+            return [a.act(k, t) for a in agents]
+        u: list[np.ndarray | None] = [None] * len(agents)
+        for i, a in enumerate(agents):
+            if a.guidance is None:
+                u[i] = a.act(k, t)
+        kinds = {type(agents[i].guidance) for i in guided}
+        batch = _BATCHING.get() and len(kinds) == 1 and hasattr(next(iter(kinds)), "update_all")
+        if batch:
+            next(iter(kinds)).update_all(k, t, [agents[i].guidance for i in guided],
+                                         [agents[i].feedback for i in guided])
+        for i in guided:
+            u[i] = agents[i].act(k, t, guided=batch)
+        return u
+
     def step(self, k: int, t: float) -> None:
-        """Control period ``k`` at time ``t`` [s]: every agent senses and acts in order, the plants move, each
-        agent settles."""
+        """Control period ``k`` at time ``t`` [s]: every agent senses, the agents act (:meth:`_act`), the
+        plants move, each agent settles."""
         agents = self.agents
         fused = self._sense(k)
-        u = [a.act(k, t, fused) for a in agents]
+        for a in agents:
+            a.sense(k, fused)
+        u = self._act(k, t)
         accel = None
         if any(a.wind is not None for a in agents):            # F_wind / m, earth frame [m/s^2]
             accel = np.stack([np.zeros(3) if a.wind is None else a.wind.force() / self.params.m for a in agents])

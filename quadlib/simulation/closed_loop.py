@@ -127,6 +127,8 @@ def run_closed_loop(controller: Controller, reference, x0, t_final: float, dt: f
                   schedule.injector(dt, n_steps), record_signals=record_signals)
 
     t = dt * np.arange(n_steps + 1)
+    if getattr(controller, "reference", None) is reference and hasattr(controller, "tabulate"):
+        controller.tabulate(t)                            # the run's reference is a function of time
     wall0 = time.perf_counter()
     Fleet((agent,), params, dt, substeps, integrator).run(t)
 

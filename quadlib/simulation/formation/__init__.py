@@ -6,7 +6,8 @@ simulates it and returns a :class:`FormationResult` (:mod:`.result`) that saves 
 file without re-simulating.  The followers' guidance and PD are in :mod:`.followers`.
 
 Every quadrotor is an :class:`quadlib.simulation.agent.Agent` (the same agent and step as a single-vehicle run);
-per control period ``k`` (time ``t_k = k dt``) the leader first, then each follower in order:
+per control period ``k`` (time ``t_k = k dt``) every agent senses (step 1), then the leader acts and, after it,
+each follower in order (step 2; the current leader first, also after an election):
 
 1. measures ``z = h_mes(x) + v`` (when a noise model is given) and, with the estimator on, its own EKF fuses
    it; the FEEDBACK state of an agent is its EKF estimate (estimator on) or its true state;
@@ -18,7 +19,8 @@ per control period ``k`` (time ``t_k = k dt``) the leader first, then each follo
      the follower PD (5.30)-(5.41) at the leader's altitude; NMPC follower: a full reference horizon
      (5.60)-(5.64) built from P_{L,X}(k) (``'prediction'``, the thesis's scheme; the leader's prediction at
      the same instant k is used, i.e. communication is taken as instantaneous) or from the leader's current
-     state held constant (``'naive'``), tracked by an ``NMPCController``;
+     state held constant (``'naive'``), tracked by an ``NMPCController``; all followers' references are built
+     in one batched call (the numbers of building them one by one, tested);
 3. all plants move one period (RK4 sub-steps; identical agents, so one batched call);
 4. process noise is added per agent, and each EKF predicts with its agent's command.
 

@@ -165,6 +165,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
             g.neighbours = board
 
     t = dt * np.arange(n_steps + 1)
+    if hasattr(leader.controller, "tabulate"):            # an NMPC leader: its reference is a function of time
+        leader.controller.tabulate(t)
     supervisor = None
     if sc.election is not None:
         supervisor = Supervisor(sc.election, dt, fleet_agents, guidances, _active(injectors, sc, ("input",)),

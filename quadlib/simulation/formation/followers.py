@@ -15,7 +15,12 @@ import numpy as np
 
 from quadlib.formation.follower_pd import FollowerPD
 from quadlib.formation.geometry import FormationGeometry
-from quadlib.formation.references import ReferenceHorizon, follower_reference_horizon, naive_leader_prediction
+from quadlib.formation.references import (
+    ReferenceHorizon,
+    follower_reference_horizon,
+    follower_reference_horizons,
+    naive_leader_prediction,
+)
 from quadlib.simulation.agent import Agent
 from quadlib.simulation.faults import FaultInjector
 from quadlib.vehicle.model import State
@@ -54,15 +59,17 @@ class FormationSlots:
         self.geometry = geometry
         self.anchor: int | None = None
 
-    def offsets(self, j: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def offsets(self, j, times: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(lambda_j^d, d lambda_j^d/dt) at ``times`` [s] (rows,): constant (2|3,) and ``None`` for a fixed
-        shape flown from the original leader (the thesis's path, unchanged), else (rows, 2|3) each."""
+        shape flown from the original leader (the thesis's path, unchanged), else (rows, 2|3) each.  For an
+        array of slots ``j`` (F,): (F, 2|3) and ``None``, or (F, rows, 2|3) each."""
         geo = self.geometry
         if geo.schedule is None and self.anchor is None:
             return geo.offsets_array[j], None
         off, rate = geo.desired_offsets(times)
         anchor = -1 if self.anchor is None else self.anchor
-        return relative_offsets(off, anchor)[:, j], relative_offsets(rate, anchor)[:, j]
+        off, rate = relative_offsets(off, anchor)[:, j], relative_offsets(rate, anchor)[:, j]
+        return (off, rate) if np.ndim(j) == 0 else (np.moveaxis(off, 1, 0), np.moveaxis(rate, 1, 0))
 
 
 class NeighbourBoard:
@@ -158,8 +165,31 @@ class FollowerGuidance:
         self.link_ok = True
 
     def update(self, k: int, t: float, x_feedback: np.ndarray) -> None:
-        """Build the reference horizon of control step ``k`` at time ``t`` [s] from the leader's broadcast, record
-        it, and hand the neighbours' shifted predictions to an avoiding NMPC (:class:`NeighbourBoard`)."""
+        """Build the reference horizon of control step ``k`` at time ``t`` [s] from the leader's broadcast and
+        this follower's feedback state, and record it (a batch of one of :meth:`update_all`)."""
+        self.update_all(k, t, [self], [x_feedback])
+
+    @staticmethod
+    def update_all(k: int, t: float, guidances: list[FollowerGuidance], feedbacks: list[np.ndarray]) -> None:
+        """:meth:`update` for several followers of one formation at once: their horizons (5.60)-(5.64) in one
+        batched call per horizon length (:func:`quadlib.formation.references.follower_reference_horizons`)."""
+        by_rows: dict[int, list[int]] = {}
+        for i, g in enumerate(guidances):
+            by_rows.setdefault(g.rows, []).append(i)
+        for rows, members in by_rows.items():
+            group = [guidances[i] for i in members]
+            first = group[0]
+            offsets, rates = first.slots.offsets(np.array([g.j for g in group]), t + first.dt * np.arange(rows))
+            h = follower_reference_horizons(np.stack([g._leader_prediction(k) for g in group]),
+                                            np.stack([feedbacks[i] for i in members]), offsets, first.dt,
+                                            np.stack([g.K for g in group]), np.array([g.yaw_offset for g in group]),
+                                            rates)                                       # (5.61)-(5.64)
+            for n, g in enumerate(group):
+                g._accept(k, ReferenceHorizon(h.states[n], h.v_body[n], h.errors[n]))
+
+    def _leader_prediction(self, k: int) -> np.ndarray:
+        """P_{L,X}(k) (rows, 12) as this follower received it (row 0 := the leader's feedback state), or the
+        naive prediction (the naive scheme, a PD follower, or a lost link); sets :attr:`link_ok`."""
         leader_prediction = None
         self.link_ok = True
         if self.use_prediction:
@@ -168,24 +198,24 @@ class FollowerGuidance:
             leader_prediction = broadcast if self.slots.anchor is not None else self.injector.receive(k, broadcast)
             self.link_ok = leader_prediction is not None
         if leader_prediction is None:
-            leader_prediction = naive_leader_prediction(self.leader.feedback, self.rows - 1)
-        else:
-            leader_prediction = np.array(leader_prediction[:self.rows], dtype=float)
-            leader_prediction[0] = self.leader.feedback            # P_{L,X}(k) row 0 := the leader's state
-        self._set(k, t, leader_prediction, x_feedback)
-        if self.horizons is not None:
-            self.horizons[k, :self.rows] = self.current.states
+            return naive_leader_prediction(self.leader.feedback, self.rows - 1)
+        leader_prediction = np.array(leader_prediction[:self.rows], dtype=float)
+        leader_prediction[0] = self.leader.feedback                # P_{L,X}(k) row 0 := the leader's state
+        return leader_prediction
+
+    def _accept(self, k: int, h: ReferenceHorizon, whole: bool = True) -> None:
+        """Make ``h`` the current horizon and record it (row 0; with ``whole`` the whole horizon too, when the
+        run records horizons)."""
+        self.current = h
+        self.x_ref[k], self.v_ref[k], self.errors[k] = h.states[0], h.v_body[0], h.errors[0]
+        if whole and self.horizons is not None:
+            self.horizons[k, :self.rows] = h.states
 
     def finish(self, k: int, t: float, x_feedback: np.ndarray) -> None:
         """Record the instantaneous reference at the last sample ``k`` (no control step: naive, one row)."""
-        self._set(k, t, naive_leader_prediction(self.leader.feedback, 1), x_feedback)
-
-    def _set(self, k: int, t: float, leader_prediction: np.ndarray, x_feedback: np.ndarray) -> None:
-        offset, rate = self.slots.offsets(self.j, t + self.dt * np.arange(len(leader_prediction)))
-        h = follower_reference_horizon(leader_prediction, x_feedback, offset, self.dt, self.K,
-                                       self.yaw_offset, rate)                             # (5.61)-(5.64)
-        self.current = h
-        self.x_ref[k], self.v_ref[k], self.errors[k] = h.states[0], h.v_body[0], h.errors[0]
+        offset, rate = self.slots.offsets(self.j, t + self.dt * np.arange(2))
+        self._accept(k, follower_reference_horizon(naive_leader_prediction(self.leader.feedback, 1), x_feedback,
+                                                   offset, self.dt, self.K, self.yaw_offset, rate), whole=False)
 
     @property
     def neighbour_positions(self) -> tuple[np.ndarray, np.ndarray] | None:
