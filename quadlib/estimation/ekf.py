@@ -193,13 +193,12 @@ def _check_spd(name: str, P: np.ndarray, stage: str) -> np.ndarray:
     :class:`CovarianceError` naming ``name`` (``name[i]`` for filter i of a batch) otherwise."""
     def which(bad: np.ndarray) -> str:
         return name if P.shape[0] == 1 else f"{name}[{int(np.flatnonzero(bad)[0])}]"
-    finite = np.isfinite(P).all(axis=(1, 2))
-    if not finite.all():
+    if not np.isfinite(P).all():                    # one pass in the usual case; which filter only on failure
+        finite = np.isfinite(P).all(axis=(1, 2))
         raise CovarianceError(f"{which(~finite)} became non-finite after the {stage}")
     PT = P.transpose(0, 2, 1)
-    scale = np.maximum(np.abs(P).max(axis=(1, 2)), 1e-300)
-    asym = np.abs(P - PT).max(axis=(1, 2)) / scale
-    if np.any(asym > 1e-8):
+    asym = np.abs(P - PT).max(axis=(1, 2)) / np.maximum(np.abs(P).max(axis=(1, 2)), 1e-300)
+    if (asym > 1e-8).any():
         raise CovarianceError(f"{which(asym > 1e-8)} lost symmetry after the {stage} (relative asymmetry "
                               f"{asym.max():.3g})")
     P = 0.5 * (P + PT)
@@ -330,12 +329,12 @@ class EKFBatch:
 
         H of (4.78) selects states, so H P H^T, P H^T and K H are taken by indexing (exactly the products)."""
         s = self.settings
-        meas, R, psi = self._pattern(comps)
+        meas, R, psi, hph = self._pattern(comps)
         x, P = self.x[rows], self.P[rows]
         nu = z[:, comps] - x[:, meas]                                          # innovation of (4.72)
         if psi.size:
             nu[:, psi] = wrap_to_pi(nu[:, psi])                                # heading innovation in (-pi, pi]
-        S = P[:, meas][:, :, meas] + R                                         # innovation covariance of (4.71)
+        S = P[:, hph[0], hph[1]] + R                                           # innovation covariance of (4.71)
         self.last_innovation[rows[:, None], comps] = nu
         gated = np.zeros(rows.size, dtype=bool)
         if s.innovation_gate_sigma is not None:
@@ -362,11 +361,13 @@ class EKFBatch:
             self.last_status[r] = "partial" if partial else "fused"
 
     def _pattern(self, comps: np.ndarray) -> tuple:
-        """(measured states, R_v of these components, position of psi among them) of a set of components."""
+        """(measured states, R_v of these components, position of psi among them, the index of H P H^T in P)
+        of a set of components."""
         key = comps.tobytes()
         if key not in self._patterns:
-            self._patterns[key] = (_MEASURED[comps], self.settings.R[np.ix_(comps, comps)],
-                                   np.flatnonzero(comps == Z_PSI))
+            meas = _MEASURED[comps]
+            self._patterns[key] = (meas, self.settings.R[np.ix_(comps, comps)], np.flatnonzero(comps == Z_PSI),
+                                   np.ix_(meas, meas))
         return self._patterns[key]
 
     def _count(self, rows: np.ndarray, status: str) -> None:
