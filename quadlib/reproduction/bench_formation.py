@@ -4,9 +4,11 @@ unshared, unbatched baseline measured in the same process.
 ``python -m quadlib bench --only formation [--quick]`` runs :func:`benchmark_formation_speed` and merges its
 section ``formation_speed`` into ``results/bench.json`` (the other sections are kept); ``make bench`` runs it
 with everything else.  Three measurements, each once as the engine runs today (identical agents share one NMPC
-build, :data:`quadlib.control.nmpc.core.BUILD_CACHE`; the fleet fuses and predicts every EKF in one call,
-:class:`quadlib.simulation.agent.Fleet`) and once as the baseline (inside ``unshared()`` and ``unbatched()``:
-every agent builds its own NMPC and steps its own EKF):
+build, :data:`quadlib.control.nmpc.core.BUILD_CACHE`; the fleet fuses and predicts every EKF in one call and
+builds every follower's reference horizon in one call, :class:`quadlib.simulation.agent.Fleet`) and once as the
+baseline (inside ``unshared()`` and ``unbatched()``: every agent builds its own NMPC, steps its own EKF and
+builds its own reference horizon).  What both share is not in the ratio: the compiled kernels, the NMPC
+solve itself, the leader's reference evaluated ahead (``NMPCController.tabulate``):
 
 * ``thesis``: the thesis's 3-agent EKF-NMPC formation of section 5.3 (``FormationScenario.thesis('nmpc',
   estimator=True)``, 10 s, the notebooks' default backend), best of ``repeats`` runs;
