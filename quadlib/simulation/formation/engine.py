@@ -12,7 +12,12 @@ from quadlib.control.pd import CascadePD
 from quadlib.formation.follower_pd import FollowerPD
 from quadlib.formation.geometry import desired_position, formation_error, relative_position
 from quadlib.simulation.agent import Agent, Controller, Fleet, Trace, check_memory
-from quadlib.simulation.formation.election import Supervisor
+from quadlib.simulation.formation.election import (
+    NO_CANDIDATE_COUNTER,
+    Supervisor,
+    flags_after_elections,
+    lost_leaders,
+)
 from quadlib.simulation.formation.followers import (
     POSITION,
     ElectedReference,
@@ -69,25 +74,32 @@ def _follower_controller(sc: FormationScenario, j: int, guidance: FollowerGuidan
                                            sc.follower_feedforward_tau, derivative=sc.pd_derivative), guidance)
 
 
+def _kinds(sc: FormationScenario, stages: tuple) -> set[str]:
+    """The fault kinds (flag names) of the scenario's faults acting on one of ``stages``."""
+    return {kind for f in sc.faults.faults if f.acts_on in stages for kind in f.kinds}
+
+
 def _active(injectors: list, sc: FormationScenario, stages: tuple) -> list[np.ndarray]:
     """Per agent, a boolean (K+1,) array: a fault of one of ``stages`` is active at t_k (:mod:`.election`:
     actuator faults are a failure of the agent; the leader-link faults of the ``'prediction'`` stage are not)."""
-    kinds = {kind for f in sc.faults.faults if f.acts_on in stages for kind in f.kinds}
+    kinds = _kinds(sc, stages)
     return [np.any([flag for kind, flag in inj.flags.items() if kind in kinds]
                    or [np.zeros(sc.n_steps + 1, dtype=bool)], axis=0) for inj in injectors]
 
 
 def _promote(sc: FormationScenario, agents: list, guidances: list, slots: FormationSlots, board, j: int,
              t_e: float) -> None:
-    """Follower slot ``j`` becomes the leader at ``t_e`` [s]: it flies the mission reference translated by its
-    slot, the other followers re-form around it (:mod:`.election`)."""
+    """Follower slot ``j`` becomes the leader at ``t_e`` [s]: it flies the reference of the leader it replaces
+    translated by its slot (the mission reference plus a constant shift), the other followers re-form around it
+    (:mod:`.election`; called once per election)."""
     new = agents[j + 1]
-    lead_ref = sc.reference.states(np.array([t_e]))[0]
-    offset, _ = slots.offsets(j, np.array([t_e]))
+    lost = sc.reference if slots.anchor is None else agents[slots.anchor + 1].controller.reference
+    lead_ref = lost.states(np.array([t_e]))[0]
+    offset, _ = slots.offsets(j, np.array([t_e]))                 # relative to the leader it replaces
     offset = np.atleast_2d(offset)[0]
-    shift = np.zeros(3)
     here = desired_position(lead_ref, offset)
-    shift[:len(here)] = here - lead_ref[POSITION][:len(here)]
+    shift = np.array(lost.shift) if slots.anchor is not None else np.zeros(3)
+    shift[:len(here)] += here - lead_ref[POSITION][:len(here)]
     reference = ElectedReference(sc.reference, shift, board, j + 1)
     if sc.followers[j].controller == "nmpc":
         new.controller.reference = reference                      # keeps its NMPC, warm start and counters
@@ -98,9 +110,9 @@ def _promote(sc: FormationScenario, agents: list, guidances: list, slots: Format
     new.guidance = None
     slots.anchor = j
     has_plan = sc.followers[j].controller == "nmpc"
-    for g in guidances:
+    for g, spec in zip(guidances, sc.followers):
         g.leader = new
-        g.use_prediction = g.use_prediction and has_plan
+        g.use_prediction = has_plan and spec.controller == "nmpc" and sc.follower_reference == "prediction"
 
 
 def run_formation(scenario: FormationScenario, progress: bool = False) -> FormationResult:
@@ -193,8 +205,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
             g.finish(n_steps, t[-1], a.feedback)
     x_ref[:, 0] = sc.reference.states(t)
     leader_index = np.zeros(n_steps + 1, dtype=np.int64) if supervisor is None else supervisor.leader_index
-    for new in np.unique(leader_index[leader_index > 0]):           # an elected leader records its own reference
-        since = leader_index == new
+    for new in np.unique(leader_index[leader_index > 0]):   # an elected leader records its own reference, also once lost
+        since = np.logical_or.accumulate(leader_index == new)
         x_ref[since, new] = fleet_agents[new].controller.reference.states(t[since])
         v_ref[since, new - 1] = e_est[since, new - 1] = np.nan
 
@@ -207,6 +219,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         info = a.trace.info
         counters[a.name] = dict(Counter(f"nmpc_status_{s.status}" for s in getattr(a.controller, "solutions", ())))
         counters[a.name].update(a.counters(faults=len(sc.faults) > 0))
+        if supervisor is not None:
+            counters[a.name][NO_CANDIDATE_COUNTER] = supervisor.no_candidate_steps[a.name]
         if "solve_time" not in info:
             continue
         for key, values in solve.items():
@@ -221,6 +235,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     xs = stacked["x"]
     leader_true = xs[np.arange(n_steps + 1), leader_index]
     desired = relative_offsets(geo.desired_offsets(t)[0], leader_index - 1)  # (K+1, n_f, d); NaN: the leader
+    desired[lost_leaders(leader_index, n)[:, 1:]] = np.nan                   # and the lost leaders (no slot)
     dim = desired.shape[-1]
     e_true = np.stack([formation_error(leader_true, xs[:, j + 1], desired[:, j], yaw_offsets[j]) for j in range(n_f)],
                       axis=1)
@@ -230,6 +245,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
 
     kinds = sorted({kind for inj in injectors for kind in inj.flags})
     no_flags = np.zeros(n_steps + 1, dtype=bool)
+    result_leader = leader_index if supervisor is not None else None
     result = FormationResult(
         t=t, x=xs, u=stacked["u"], x_ref=x_ref, v_ref=v_ref, formation_error=e_true, relative_position=lam,
         distances=distances, solve_time=solve["solve_time"], solve_iterations=solve["iterations"],
@@ -237,8 +253,9 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         z=stacked.get("z"), formation_error_est=e_est if sc.estimator else None, predictions=preds,
         reference_horizons=ref_h, u_command=stacked.get("u_command"), counters=counters, meta=sc.describe(),
         desired_offsets=desired if geo.schedule is not None or supervisor is not None else None,
-        leader_index=leader_index if supervisor is not None else None,
+        leader_index=result_leader,
         elections=[] if supervisor is None else supervisor.elections,
-        fault_flags={kind: np.stack([inj.flags.get(kind, no_flags) for inj in injectors], axis=1) for kind in kinds})
+        fault_flags=flags_after_elections({kind: np.stack([inj.flags.get(kind, no_flags) for inj in injectors], axis=1)
+                                           for kind in kinds}, _kinds(sc, ("prediction",)), result_leader))
     result.wall_time_s = time.perf_counter() - wall0
     return result

@@ -7,7 +7,8 @@ share, and the one summary row per run its table holds.
   desired paths passing 0.3 m apart (0.15 m above and below the leader's altitude), with or without the NMPC's
   neighbour avoidance;
 * :func:`leader_loss_scenario` -- three followers; the leader fails (its thrust lost) or its link is lost, and
-  a follower is elected (:mod:`quadlib.simulation.formation.election`).
+  a follower is elected (:mod:`quadlib.simulation.formation.election`); optionally a second agent (e.g. the
+  elected one) fails later and a second election follows.
 """
 from __future__ import annotations
 
@@ -76,18 +77,23 @@ def swap_scenario(avoid: bool, t_final: float = 7.0, d_min: float = D_MIN) -> Fo
 
 
 def leader_loss_scenario(cause: str = "failure", rule: str = "lowest_index", t_final: float = 10.0,
-                         t_loss: float = 3.0) -> FormationScenario:
+                         t_loss: float = 3.0, then_fails: tuple[str, float] | None = None) -> FormationScenario:
     """Three followers behind the helix leader; at ``t_loss`` [s] the leader loses all thrust (``'failure'``, PD
-    agents) or its broadcast stops reaching the followers (``'link'``, NMPC agents in 'prediction' mode)."""
+    agents) or its broadcast stops reaching the followers (``'link'``, NMPC agents in 'prediction' mode).
+    ``then_fails`` = (agent name, time [s]): that agent loses all thrust too at that time (a second loss when
+    it is the one elected first)."""
     if cause not in ("failure", "link"):
         raise ValueError(f"cause must be 'failure' or 'link', got {cause!r}")
     geometry, election = FormationGeometry(offsets=LOSS_OFFSETS), LeaderElection(rule)
+    second = () if then_fails is None else (ThrustLoss(start=then_fails[1], fraction=1.0, agent=then_fails[0]),)
     if cause == "failure":
         return FormationScenario(**_agents(LOSS_OFFSETS, "pd"), geometry=geometry, t_final=t_final, dt=0.01,
-                                 faults=(ThrustLoss(start=t_loss, fraction=1.0, agent="L"),), election=election)
+                                 faults=(ThrustLoss(start=t_loss, fraction=1.0, agent="L"),) + second,
+                                 election=election)
     return FormationScenario(**_agents(LOSS_OFFSETS, "nmpc"), geometry=geometry, t_final=t_final, dt=DT,
-                             nmpc=NMPCSettings(dt=DT, horizon=HORIZON), faults=(LinkLoss(1.0, start=t_loss),),
-                             election=election, record_horizons=False)
+                             nmpc=NMPCSettings(dt=DT, horizon=HORIZON),
+                             faults=(LinkLoss(1.0, start=t_loss),) + second, election=election,
+                             record_horizons=False)
 
 
 def summary(name: str, result: FormationResult, d_min: float | None = None, settle: float = 0.0) -> dict:
