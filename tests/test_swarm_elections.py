@@ -53,7 +53,7 @@ def test_two_successive_losses_give_two_elections_and_the_formation_reforms_arou
     lost = lost_leaders(r.leader_index, r.n_agents)
     assert lost[k2:, a1].all() and not lost[:k2, a1].any() and lost[k1:, 0].all()
     assert np.all(np.isnan(r.desired_offsets[k1:, a1 - 1])) and np.all(np.isfinite(r.desired_offsets[:k1, a1 - 1]))
-    assert np.all(np.isnan(r.formation_error[k1:, a1 - 1, :2])) and np.all(np.isfinite(r.formation_error[:k1]))
+    assert np.all(np.isnan(r.formation_error[k1:, a1 - 1])) and np.all(np.isfinite(r.formation_error[:k1]))
     assert all(c[NO_CANDIDATE_COUNTER] == 0 for c in r.counters.values())
 
 

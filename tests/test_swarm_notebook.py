@@ -46,7 +46,7 @@ def test_notebook_08_quick_mode_shows_its_figures_and_writes_its_table(tmp_path)
     assert summary["quick"] is True and len(runs) == 6
     assert runs["swap without avoidance"]["min_distance_m"] < 0.5 * D_MIN
     assert runs["swap with avoidance"]["min_distance_m"] >= D_MIN - 0.02
-    assert [e["elected"] for e in runs["leader failure (closest)"]["elections"]] == ["F2"]
+    assert [e["elected"] for e in runs["leader failure (closest)"]["elections"]] == ["F2", "F3"]
     assert [e["elected"] for e in runs["leader link loss (lowest index)"]["elections"]] == ["F1"]
     text = (tmp_path / "results" / "swarm.md").read_text()
     assert "swap with avoidance" in text and "min distance [m]" in text

@@ -136,8 +136,8 @@ def plot_swap_paths(runs: dict):
 
 
 def plot_election(fr):
-    """(a) from above: every agent's path, the election instant marked on each path; (b) the altitudes (a failed
-    leader falls: the axis is cut 3 m below the lowest follower); (c) the planar formation error of every
+    """(a) from above: every agent's path, the election instants marked on each path; (b) the altitudes (a failed
+    leader falls: the axis is cut 3 m below the lowest agent never lost); (c) the planar formation error of every
     follower (relative to the leader of the time) and the elections."""
     fig, (top, alt, err) = plt.subplots(1, 3, figsize=(13.5, 4.2), layout="constrained",
                                         gridspec_kw={"width_ratios": (1.0, 1.0, 1.2)})
@@ -156,17 +156,19 @@ def plot_election(fr):
         alt.plot(fr.t, fr.x[:, k, State.Z], color=_colour(k, n), lw=1.1)
     for e in fr.elections:
         alt.axvline(e["t"], color="C3", lw=1.0, ls=(0, (2, 2)))
-    alt.set_ylim(max(alt.get_ylim()[0], float(np.min(fr.x[:, 1:, State.Z])) - 3.0), None)
+    lost = {e["lost"] for e in fr.elections}
+    kept = [k for k in range(n) if fr.agent_names[k] not in lost] or list(range(n))
+    alt.set_ylim(max(alt.get_ylim()[0], float(np.min(fr.x[:, kept, State.Z])) - 3.0), None)
     alt.set_xlabel(TIME_LABEL)
     alt.set_ylabel(state_label(State.Z))
     alt.set_title("(b) altitude", loc="left")
     planar = np.linalg.norm(fr.formation_error[..., :2], axis=-1)
     for j in range(n - 1):
         err.plot(fr.t, planar[:, j], color=_colour(j + 1, n), lw=1.1)
-    for e in fr.elections:
+    for m, e in enumerate(fr.elections):
         err.axvline(e["t"], color="C3", lw=1.0, ls=(0, (2, 2)))
         err.annotate(f"{e['elected']} elected ({e['cause']})", (e["t"], 1.0), xycoords=("data", "axes fraction"),
-                     xytext=(4, -12), textcoords="offset points", color="C3")
+                     xytext=(4, -12 * (m + 1)), textcoords="offset points", color="C3")
     err.set_xlabel(TIME_LABEL)
     err.set_ylabel(r"$\|(e_x, e_y)\|$ [m]")
     err.set_title("(c) formation error about the leader of the time", loc="left")

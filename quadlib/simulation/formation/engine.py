@@ -235,10 +235,11 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
     xs = stacked["x"]
     leader_true = xs[np.arange(n_steps + 1), leader_index]
     desired = relative_offsets(geo.desired_offsets(t)[0], leader_index - 1)  # (K+1, n_f, d); NaN: the leader
-    desired[lost_leaders(leader_index, n)[:, 1:]] = np.nan                   # and the lost leaders (no slot)
+    desired[lost_leaders(leader_index, n)[:, 1:]] = np.nan                   # nor have the lost leaders
     dim = desired.shape[-1]
     e_true = np.stack([formation_error(leader_true, xs[:, j + 1], desired[:, j], yaw_offsets[j]) for j in range(n_f)],
                       axis=1)
+    e_true[np.isnan(desired[..., 0])] = np.nan                              # no slot, no formation error
     lam = np.stack([relative_position(leader_true, xs[:, j + 1], dim) for j in range(n_f)], axis=1)
     pos = xs[..., POSITION]
     distances = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)

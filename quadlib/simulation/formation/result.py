@@ -28,7 +28,8 @@ class FormationResult(SavedArrays):
         reference horizon, positions (5.64), velocities (5.25)/(5.63))
     v_ref : (K+1, n_f, n_e) formation-controller output v_i^ref = [v_x, v_y (follower body frame), psi'(, v_z)] (5.25);
         n_e = 3 for planar offsets, 4 with the vertical channel (3D offsets or a schedule)
-    formation_error : (K+1, n_f, n_e) e_i of (5.14)-(5.16) (+ e_iz) from the TRUE states [m, m, rad(, m)]
+    formation_error : (K+1, n_f, n_e) e_i of (5.14)-(5.16) (+ e_iz) from the TRUE states [m, m, rad(, m)], about
+        the leader of each sample; NaN for an agent without a slot (an elected leader, a lost one)
     formation_error_est : (K+1, n_f, 3) the same from the feedback (estimated) states, or ``None``
     relative_position : (K+1, n_f, 2|3) true lambda_i of (5.6)-(5.7) (+ z_i - z_L for 3D offsets) [m]
     distances : (K+1, n, n) true 3-D distances between agents [m]
@@ -41,15 +42,20 @@ class FormationResult(SavedArrays):
     solve_success : (K, n) int8: 1 solved, 0 solver failure, -1 (``NOT_NMPC``) agent without NMPC
 
     desired_offsets : (K+1, n_f, 2|3) lambda_j^d(t_k) [m] of each follower relative to the leader of that sample
-        (a schedule's time-varying offsets; after an election re-anchored on the new leader, whose own row is
-        NaN), or ``None`` for a fixed shape and a fixed leader (then ``meta['offsets']``)
+        (a schedule's time-varying offsets; after an election re-anchored on the new leader; NaN rows: the
+        current leader's and the lost leaders'), or ``None`` for a fixed shape and a fixed leader (then
+        ``meta['offsets']``)
     leader_index : (K+1,) the agent leading at t_k (0 = the original leader), or ``None`` without elections
-    elections : one dict per leader election: ``t`` [s], ``lost``, ``elected`` (agent names), ``cause``
+    elections : one dict per leader election, in order (a run may hold several,
+        :mod:`quadlib.simulation.formation.election`): ``t`` [s], ``lost``, ``elected`` (agent names), ``cause``
 
     fault_flags : per fault kind of the run's schedule, a boolean (K+1, n) array: that fault is active on
-        agent i at t_k (:mod:`quadlib.simulation.faults`)
+        agent i at t_k (:mod:`quadlib.simulation.faults`).  The leader-link kinds (``prediction_loss``,
+        ``link_loss``) describe the ORIGINAL leader's links: they are set only while it leads (after the first
+        election nobody listens on those links; an elected leader's links are not hit by the schedule)
 
-    counters : per agent name, event counts (EKF, NMPC statuses, the ``fault_*`` counters);  meta : the
+    counters : per agent name, event counts (EKF, NMPC statuses, the ``fault_*`` counters; with elections
+        ``election_no_candidate_steps``: periods this agent was lost as leader with nobody to elect);  meta : the
     scenario description (JSON).  ``save``/``load``: ONE ``.npz`` file (:mod:`quadlib.simulation.persistence`).
     """
 
