@@ -37,9 +37,9 @@ leader stays in the simulation (it is still an obstacle for the avoiding NMPCs),
 and has no slot any more (its rows of ``desired_offsets`` and ``formation_error`` are NaN).
 
 No candidate left (every other follower lost or faulty at t_k): no election; the lost leader stays the leader
-the followers follow, the supervisor logs a warning once and tries again every period (a follower whose
-fault ends becomes a candidate), and counts the periods in the lost leader's counter
-``election_no_candidate_steps``.
+the followers follow, the supervisor logs a warning (once per loss), tries again every period (a follower whose
+fault ends becomes a candidate; a leader whose fault ends first leads on) and counts those periods in the lost
+leader's counter ``election_no_candidate_steps``.
 
 Each election is recorded (time, old and new leader, cause) in ``FormationResult.elections`` and the current
 leader per sample in ``FormationResult.leader_index``.
@@ -103,6 +103,7 @@ class Supervisor:
         self.lost: list[int] = []                      # agents lost as leaders, in order
         self.unhealthy_steps = 0
         self.no_candidate_steps = {a.name: 0 for a in agents}
+        self.warned = False                            # this loss has been reported without a candidate
         self.last_heard = self._position(0)
         self.elections: list[dict] = []
         self.leader_index = np.zeros(len(input_faults[0]), dtype=np.int64)
@@ -126,7 +127,7 @@ class Supervisor:
         failed = bool(self.input_faults[self.leader][k])
         link_down = self._link_down()
         if not (failed or link_down):
-            self.unhealthy_steps = 0
+            self.unhealthy_steps, self.warned = 0, False
             self.last_heard = self._position(self.leader)
             return
         self.unhealthy_steps += 1
@@ -135,7 +136,8 @@ class Supervisor:
         old = self.agents[self.leader].name
         healthy = self.candidates(k)
         if not healthy:
-            if self.no_candidate_steps[old] == 0:
+            if not self.warned:
+                self.warned = True
                 log.warning("t = %.3f s: leader %s lost but no healthy follower left to elect; it stays the "
                             "leader, elections retried every period", (k + 1) * self.dt, old)
             self.no_candidate_steps[old] += 1
@@ -151,7 +153,7 @@ class Supervisor:
                  self.agents[new].name)
         self.promote(new - 1, t)
         self.lost.append(self.leader)
-        self.leader, self.unhealthy_steps = new, 0
+        self.leader, self.unhealthy_steps, self.warned = new, 0, False
         self.last_heard = self._position(new)
         self.leader_index[k + 1:] = new
 
