@@ -105,3 +105,10 @@ def test_link_loss_flags_end_with_the_original_leaders_links_and_an_elected_nmpc
     # the thrust loss is the elected leader's own failure: flagged to the end
     assert np.all(r.fault_flags["thrust_loss"][_k(4.5, 0.05):, 1]) and r.fault_active[-1, 1]
     assert not r.fault_active[-1, 2:].any()
+
+
+def test_a_second_failure_of_the_loss_scenario_is_validated():
+    with pytest.raises(ValueError, match=r"then_fails must be None or \(agent name, time \[s\]\), got 'F1'"):
+        leader_loss_scenario(then_fails="F1")
+    with pytest.raises(ValueError, match=r"ThrustLoss.agent must be one of \['L', 'F1', 'F2', 'F3'\], got 'F9'"):
+        leader_loss_scenario(then_fails=("F9", 6.0))

@@ -137,7 +137,7 @@ def plot_swap_paths(runs: dict):
 
 def plot_election(fr):
     """(a) from above: every agent's path, the election instants marked on each path; (b) the altitudes (a failed
-    leader falls: the axis is cut 3 m below the lowest agent never lost); (c) the planar formation error of every
+    leader falls: the axis spans the agents never lost, 3 m below and 1 m above them); (c) the planar formation error of every
     follower (relative to the leader of the time) and the elections."""
     fig, (top, alt, err) = plt.subplots(1, 3, figsize=(13.5, 4.2), layout="constrained",
                                         gridspec_kw={"width_ratios": (1.0, 1.0, 1.2)})
@@ -158,7 +158,8 @@ def plot_election(fr):
         alt.axvline(e["t"], color="C3", lw=1.0, ls=(0, (2, 2)))
     lost = {e["lost"] for e in fr.elections}
     kept = [k for k in range(n) if fr.agent_names[k] not in lost] or list(range(n))
-    alt.set_ylim(max(alt.get_ylim()[0], float(np.min(fr.x[:, kept, State.Z])) - 3.0), None)
+    alt.set_ylim(max(alt.get_ylim()[0], float(np.min(fr.x[:, kept, State.Z])) - 3.0),
+                 float(np.max(fr.x[:, kept, State.Z])) + 1.0)
     alt.set_xlabel(TIME_LABEL)
     alt.set_ylabel(state_label(State.Z))
     alt.set_title("(b) altitude", loc="left")

@@ -93,12 +93,12 @@ def _promote(sc: FormationScenario, agents: list, guidances: list, slots: Format
     translated by its slot (the mission reference plus a constant shift), the other followers re-form around it
     (:mod:`.election`; called once per election)."""
     new = agents[j + 1]
-    lost = sc.reference if slots.anchor is None else agents[slots.anchor + 1].controller.reference
-    lead_ref = lost.states(np.array([t_e]))[0]
+    replaced = sc.reference if slots.anchor is None else agents[slots.anchor + 1].controller.reference
+    lead_ref = replaced.states(np.array([t_e]))[0]
     offset, _ = slots.offsets(j, np.array([t_e]))                 # relative to the leader it replaces
     offset = np.atleast_2d(offset)[0]
     here = desired_position(lead_ref, offset)
-    shift = np.array(lost.shift) if slots.anchor is not None else np.zeros(3)
+    shift = np.array(replaced.shift) if slots.anchor is not None else np.zeros(3)
     shift[:len(here)] += here - lead_ref[POSITION][:len(here)]
     reference = ElectedReference(sc.reference, shift, board, j + 1)
     if sc.followers[j].controller == "nmpc":

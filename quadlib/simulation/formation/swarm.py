@@ -85,6 +85,8 @@ def leader_loss_scenario(cause: str = "failure", rule: str = "lowest_index", t_f
     if cause not in ("failure", "link"):
         raise ValueError(f"cause must be 'failure' or 'link', got {cause!r}")
     geometry, election = FormationGeometry(offsets=LOSS_OFFSETS), LeaderElection(rule)
+    if then_fails is not None and (not isinstance(then_fails, tuple) or len(then_fails) != 2):
+        raise ValueError(f"then_fails must be None or (agent name, time [s]), got {then_fails!r}")
     second = () if then_fails is None else (ThrustLoss(start=then_fails[1], fraction=1.0, agent=then_fails[0]),)
     if cause == "failure":
         return FormationScenario(**_agents(LOSS_OFFSETS, "pd"), geometry=geometry, t_final=t_final, dt=0.01,
