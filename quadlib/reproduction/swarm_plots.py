@@ -137,8 +137,8 @@ def plot_swap_paths(runs: dict):
 
 def plot_election(fr):
     """(a) from above: every agent's path, the election instants marked on each path; (b) the altitudes (a failed
-    leader falls: the axis spans the agents never lost, 3 m below and 1 m above them); (c) the planar formation error of every
-    follower (relative to the leader of the time) and the elections."""
+    leader falls: the axis spans the agents never lost, 3 m below and 1 m above them); (c) the planar formation
+    error of every follower (relative to the leader of the time) and the elections."""
     fig, (top, alt, err) = plt.subplots(1, 3, figsize=(13.5, 4.2), layout="constrained",
                                         gridspec_kw={"width_ratios": (1.0, 1.0, 1.2)})
     n = fr.n_agents

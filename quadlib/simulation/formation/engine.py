@@ -205,7 +205,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
             g.finish(n_steps, t[-1], a.feedback)
     x_ref[:, 0] = sc.reference.states(t)
     leader_index = np.zeros(n_steps + 1, dtype=np.int64) if supervisor is None else supervisor.leader_index
-    for new in np.unique(leader_index[leader_index > 0]):   # an elected leader records its own reference, also once lost
+    for new in np.unique(leader_index[leader_index > 0]):     # an elected leader records its reference, also once lost
         since = np.logical_or.accumulate(leader_index == new)
         x_ref[since, new] = fleet_agents[new].controller.reference.states(t[since])
         v_ref[since, new - 1] = e_est[since, new - 1] = np.nan
