@@ -68,6 +68,17 @@ def test_batched_guidance_equals_the_follower_by_follower_run():
     assert batched.counters["F2"]["fault_prediction_loss_steps"] == 6
 
 
+def test_batched_guidance_after_elections_equals_the_follower_by_follower_run():
+    """After a leader loss the elected leader acts first and the others' horizons are built from it, in the
+    batched and in the follower-by-follower run alike (link loss, then the elected F1 fails in turn)."""
+    from quadlib.simulation.formation.swarm import leader_loss_scenario
+    sc = leader_loss_scenario("link", t_final=5.0, t_loss=1.0, then_fails=("F1", 2.5))
+    batched, baseline = _pair(sc)
+    assert [e["elected"] for e in batched.elections] == ["F1", "F2"]
+    _assert_same(batched, baseline)
+    assert batched.elections == baseline.elections
+
+
 def test_a_batch_of_horizons_equals_the_horizons_alone():
     """follower_reference_horizons row i is exactly follower_reference_horizon of follower i (planar and 3D,
     constant and time-varying offsets, with and without rates)."""
