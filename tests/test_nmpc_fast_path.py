@@ -180,6 +180,10 @@ def test_solve_overhead_section_is_written_by_the_cli(tmp_path):
     assert s["solve_over_kernel"] == pytest.approx(s["solve_us"] / s["kernel_us"])
 
 
-def test_compare_checkouts_rejects_a_folder_without_quadlib(tmp_path):
+def test_bench_solve_rejects_bad_sizes_and_folders(tmp_path):
     with pytest.raises(ValueError, match="quadlib package"):
         bench_solve.compare_checkouts(tmp_path)
+    with pytest.raises(ValueError, match="rounds"):
+        bench_solve.benchmark_solve(horizon=N, rounds=0)
+    with pytest.raises(ValueError, match="calls"):
+        bench_solve.benchmark_solve(horizon=N, calls=2.5)

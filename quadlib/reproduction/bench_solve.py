@@ -58,11 +58,14 @@ def benchmark_solve(horizon: int = 100, warm_periods: int = 40, calls: int = 200
     overhead (solve minus kernel) and whether every repeated solve gave the same control bit for bit.
     """
     from quadlib.control.nmpc import NMPC, NMPCController, NMPCSettings
+    from quadlib.core.validate import positive_int
     from quadlib.simulation.closed_loop import run_closed_loop
     from quadlib.simulation.scenarios import chapter4_x0
     from quadlib.vehicle.reference import chapter4_reference
 
-    settings = NMPCSettings(horizon=int(horizon), dt=DT)
+    horizon, warm_periods = positive_int("horizon", horizon), positive_int("warm_periods", warm_periods)
+    calls, rounds = positive_int("calls", calls), positive_int("rounds", rounds)
+    settings = NMPCSettings(horizon=horizon, dt=DT)
     reference = chapter4_reference()
     nmpc = NMPC(settings)
     controller = NMPCController(nmpc, reference)
@@ -81,7 +84,7 @@ def benchmark_solve(horizon: int = 100, warm_periods: int = 40, calls: int = 200
         controls.append(nmpc.solve(x, x_ref).u)
 
     solve_s, kernel_s = [], []
-    for _ in range(int(rounds)):                      # interleaved: both see the same load
+    for _ in range(rounds):                           # interleaved: both see the same load
         controls.clear()
         solve_s.append(_timed(solve, calls))
         kernel_s.append(_timed(kernel._call, calls))
@@ -90,8 +93,8 @@ def benchmark_solve(horizon: int = 100, warm_periods: int = 40, calls: int = 200
             break
     solve_us, kernel_us = 1e6 * np.array(solve_s), 1e6 * np.array(kernel_s)
     best_solve, best_kernel = float(solve_us.min()), float(kernel_us.min())
-    return {"backend": settings.backend, "horizon": int(horizon), "calls_per_round": int(calls),
-            "rounds": int(rounds), "solve_us": best_solve, "kernel_us": best_kernel,
+    return {"backend": settings.backend, "horizon": horizon, "calls_per_round": calls,
+            "rounds": rounds, "solve_us": best_solve, "kernel_us": best_kernel,
             "overhead_us": best_solve - best_kernel, "solve_over_kernel": best_solve / best_kernel,
             "solve_median_us": float(np.median(solve_us)), "kernel_median_us": float(np.median(kernel_us)),
             "overhead_median_us": float(np.median(solve_us - kernel_us)), "identical_repeats": identical,
@@ -121,15 +124,18 @@ def compare_checkouts(other: Path, rounds: int = 5, quick: bool = False) -> dict
     """This checkout against the checkout ``other`` (a folder holding a ``quadlib`` package): ``rounds`` worker
     processes each, alternating, with the same Python; the best formation loop and solve of each side, their
     ratios, and whether the thesis formation's states, inputs and NMPC costs are bit-identical."""
+    from quadlib.core.validate import positive_int
+
     here = Path(__file__).resolve().parents[2]
     other = Path(other).resolve()
     if not (other / "quadlib" / "__init__.py").is_file():
         raise ValueError(f"other must be a checkout with a quadlib package, got {str(other)!r}")
+    rounds = positive_int("rounds", rounds)
     sides = {"this": here, "other": other}
     runs: dict[str, list[dict]] = {name: [] for name in sides}
     arrays = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for r in range(int(rounds)):
+        for r in range(rounds):
             for name, root in sides.items():
                 out = Path(tmp) / f"{name}{r}"
                 env = {**os.environ, "PYTHONPATH": str(root)}
@@ -144,7 +150,7 @@ def compare_checkouts(other: Path, rounds: int = 5, quick: bool = False) -> dict
     best = {name: {key: min(r[key] for r in rs) for key in keys} for name, rs in runs.items()}
     a, b = arrays["this"], arrays["other"]
     difference = {k: float(np.nanmax(np.abs(a[k] - b[k]))) if a[k].shape == b[k].shape else float("inf") for k in a}
-    return {"this": str(here), "other": str(other), "rounds": int(rounds), "best": best, "runs": runs,
+    return {"this": str(here), "other": str(other), "rounds": rounds, "best": best, "runs": runs,
             "formation_loop_ratio": best["other"]["formation_loop_s"] / best["this"]["formation_loop_s"],
             "solve_ratio": best["other"]["solve_us"] / best["this"]["solve_us"],
             "max_difference": difference,
