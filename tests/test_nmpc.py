@@ -11,6 +11,7 @@ import pytest
 from quadlib.control.nmpc import (
     BACKENDS,
     BackendResult,
+    Iterate,
     NMPC,
     Q_TABLE_4_4,
     NMPCController,
@@ -238,11 +239,11 @@ def test_riccati_step_equals_a_general_qp_solver_with_active_input_bounds(refere
     w = nmpc.cold_guess(x0)
     no_active = np.zeros((N_SHORT, N_INPUTS), np.int8)
     lam_g0, lam_x0 = np.zeros(nmpc.layout.n_g), np.zeros(nmpc.layout.n_w)
-    ric = nmpc.backend.solver.qp_step(w, p, no_active, lam_g0, lam_x0, False)
+    ric = nmpc.backend.solver.qp_step(Iterate(w, lam_x0, lam_g0, no_active), p, False)
     assert ric.ok and ric.status == "QP solved (riccati)" and ric.qp_iterations > 1
     assert np.count_nonzero(ric.active) > 0
     ref = NMPC(NMPCSettings(horizon=N_SHORT, backend="rti", rti_qp_solver="qrqp"))
-    qr = ref.backend.solver.qp_step(w, p, no_active, lam_g0, lam_x0, False)
+    qr = ref.backend.solver.qp_step(Iterate(w, lam_x0, lam_g0, no_active), p, False)
     assert qr.ok
     assert np.max(np.abs(ric.w - qr.w)) < 1e-8
     assert np.array_equal(ric.active, qr.active)

@@ -187,3 +187,27 @@ def test_bench_solve_rejects_bad_sizes_and_folders(tmp_path):
         bench_solve.benchmark_solve(horizon=N, rounds=0)
     with pytest.raises(ValueError, match="calls"):
         bench_solve.benchmark_solve(horizon=N, calls=2.5)
+
+
+def test_shifted_iterate_shifts_its_multipliers_when_read_with_the_same_numbers(reference, monkeypatch):
+    nmpc = NMPC(NMPCSettings(horizon=N, dt=DT))
+    ocp = nmpc.ocp
+    assert nmpc.solve(far_start(), reference.states(DT * np.arange(N + 1))).success
+    it = nmpc.iterate
+    shifted = ocp.shift(it)
+    assert "_lam_x" not in vars(shifted) and "_lam_g" not in vars(shifted)     # not shifted yet
+    assert np.array_equal(bits(shifted.w), bits(it.w[ocp._shift_w_index]))
+    assert np.array_equal(bits(shifted.lam_x), bits(it.lam_x[ocp._shift_w_index]))
+    assert np.array_equal(bits(shifted.lam_g), bits(it.lam_g[ocp._shift_g_index]))
+    assert np.array_equal(shifted.active, np.concatenate([it.active[1:], it.active[-1:]]))
+    # an RTI step solved by the Riccati kernel never reads the warm start's multipliers
+    made = []
+    shift = ocp.shift
+    monkeypatch.setattr(ocp, "shift", lambda i: made.append(shift(i)) or made[-1])
+    sol = nmpc.solve(chapter4_x0(), reference.states(DT + DT * np.arange(N + 1)))
+    assert sol.status == "QP solved (riccati)" and "_lam_x" not in vars(made[-1]) and "_lam_g" not in vars(made[-1])
+    # fallbacks in a row follow shifted plans; each keeps at most one source iterate alive
+    monkeypatch.setattr(nmpc.backend, "solve", lambda p, x, warm: BackendResult(False, "forced", 0, None))
+    for _ in range(3):
+        assert nmpc.solve(chapter4_x0(), reference.states(DT * np.arange(N + 1))).fallback
+    assert isinstance(nmpc.iterate._source, type(nmpc.iterate)) and nmpc.iterate._source._source is None

@@ -43,6 +43,56 @@ class Iterate:
     active: np.ndarray | None = None
 
 
+class _ShiftedWhenRead:
+    """Attribute of :class:`ShiftedIterate`: the source iterate's attribute of the same name shifted by the index
+    map ``index`` (an attribute name) when first read, then kept; assignable."""
+
+    def __init__(self, index: str) -> None:
+        self.index = index
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name, self.slot = name, "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = obj.__dict__.get(self.slot)
+        if value is None:
+            value = obj.__dict__[self.slot] = take_values(getattr(obj._source, self.name), getattr(obj, self.index))
+        return value
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.slot] = value
+
+
+class ShiftedIterate(Iterate):
+    """An iterate shifted by one stage, the warm start of the next control period
+    (:meth:`~quadlib.control.nmpc.ocp.OCP.shift`, (4.57)-(4.59)): ``w`` and ``active`` are shifted now, the
+    multipliers ``lam_x`` and ``lam_g`` when they are first read -- a Gauss-Newton real-time iteration whose QP
+    the Riccati kernel solves never reads them (shifting them was a third of the warm start's cost).  The same
+    numbers either way.  ``*_index``: the shifts' index maps of w, g and the stages."""
+
+    lam_x = _ShiftedWhenRead("_w_index")
+    lam_g = _ShiftedWhenRead("_g_index")
+
+    def __init__(self, source: Iterate, w_index: np.ndarray, g_index: np.ndarray, stage_index: np.ndarray) -> None:
+        if isinstance(source, ShiftedIterate):
+            source.resolve()                       # a chain of at most one link, however many shifts in a row
+        self.w = take_values(source.w, w_index)
+        self.active = None if source.active is None else source.active.take(stage_index, axis=0)
+        self._source, self._w_index, self._g_index = source, w_index, g_index
+
+    def resolve(self) -> None:
+        """Shift the multipliers now and let go of the source iterate."""
+        self.lam_x, self.lam_g, self._source = self.lam_x, self.lam_g, None
+
+
+def take_values(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``values[index]`` of a float vector (the one-stage shifts of :class:`ShiftedIterate` and
+    :class:`~quadlib.control.nmpc.ocp.OCP`)."""
+    return np.asarray(values, dtype=float).take(index)
+
+
 @dataclass
 class BackendResult:
     """What a backend returns for one control period.

@@ -70,7 +70,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc.backend import Iterate
+from quadlib.control.nmpc.backend import ShiftedIterate, take_values
 from quadlib.control.nmpc.codegen import BufferedCall, check_size
 from quadlib.control.nmpc.settings import NMPCSettings
 from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
@@ -458,16 +458,16 @@ class OCP:
 
     def shift_w(self, w: np.ndarray) -> np.ndarray:
         """Decision vector (or bound multipliers) shifted by one stage, last stage doubled, (4.57)-(4.59)."""
-        return np.asarray(w, dtype=float).take(self._shift_w_index)
+        return take_values(w, self._shift_w_index)
 
     def shift_lam_g(self, lam_g: np.ndarray) -> np.ndarray:
         """Constraint multipliers shifted by one stage (costates lambda_j -> lambda_{j+1}, tilt rows alike)."""
-        return np.asarray(lam_g, dtype=float).take(self._shift_g_index)
+        return take_values(lam_g, self._shift_g_index)
 
-    def shift(self, it: Iterate) -> Iterate:
-        """The iterate shifted by one stage: the warm start of the next control period."""
-        return Iterate(w=self.shift_w(it.w), lam_x=self.shift_w(it.lam_x), lam_g=self.shift_lam_g(it.lam_g),
-                       active=None if it.active is None else it.active.take(self._shift_stage_index, axis=0))
+    def shift(self, it) -> ShiftedIterate:
+        """The iterate shifted by one stage: the warm start of the next control period (its multipliers shifted
+        when first read, :class:`ShiftedIterate`)."""
+        return ShiftedIterate(it, self._shift_w_index, self._shift_g_index, self._shift_stage_index)
 
     def costates(self, lam_g: np.ndarray) -> np.ndarray:
         """Costates lambda_0..lambda_N (N+1, 12) of the multipliers of g (CasADi sign: lam = -lambda)."""

@@ -120,11 +120,12 @@ class SQPSolver:
         N = ocp.horizon
         max_steps = min(s.max_iter, SQP_MAX_STEPS) if converge else 1
         if warm is None:
-            w, lam_g = ocp.cold_guess(x0), np.zeros(ocp.layout.n_g)
-            lam_x, active = np.zeros(ocp.layout.n_w), np.zeros((N, N_INPUTS), dtype=np.int8)
+            point = Iterate(ocp.cold_guess(x0), np.zeros(ocp.layout.n_w), np.zeros(ocp.layout.n_g),
+                            np.zeros((N, N_INPUTS), dtype=np.int8))
+        elif warm.active is None:
+            point = Iterate(warm.w, warm.lam_x, warm.lam_g, np.zeros((N, N_INPUTS), np.int8))
         else:
-            w, lam_g, lam_x = warm.w, warm.lam_g, warm.lam_x
-            active = warm.active if warm.active is not None else np.zeros((N, N_INPUTS), np.int8)
+            point = warm              # its multipliers are read only when needed (a ShiftedIterate shifts them then)
         newton = self.exact_hessian
         if converge:                                     # the merit function is used by converging calls only
             self.merit.p[:] = p
@@ -133,7 +134,7 @@ class SQPSolver:
         try:
             while step < max_steps:
                 step += 1
-                qp = self.qp_step(w, p, active, lam_g, lam_x, newton, allow_conic)
+                qp = self.qp_step(point, p, newton, allow_conic)
                 qp_iter += qp.qp_iterations
                 status, ok = qp.status, qp.ok
                 if not ok:
@@ -142,6 +143,7 @@ class SQPSolver:
                     self.stats["escalations"] += 1
                     converge = True                      # not converged: the backup solves this period
                     break
+                w = point.w
                 alpha, measured = 1.0, converge or newton
                 if measured:                             # the step's size: line search, contraction, convergence
                     dw = qp.w - w
@@ -158,12 +160,12 @@ class SQPSolver:
                     alpha, n_back, _ = backtrack(self.merit, w, dw, mu, f0 + mu * g0, slope)
                     self.stats["backtracks"] += n_back
                 if alpha == 1.0:
-                    w, lam_g = qp.w, qp.lam_g
+                    point = Iterate(qp.w, qp.lam_x, qp.lam_g, qp.active)
                     known = qp                           # the QP's point: its cost, tilt, finiteness are known
                 else:
-                    w, lam_g = w + alpha * dw, lam_g + alpha * (qp.lam_g - lam_g)
+                    point = Iterate(w + alpha * dw, qp.lam_x, point.lam_g + alpha * (qp.lam_g - point.lam_g),
+                                    qp.active)
                     known = None
-                lam_x, active = qp.lam_x, qp.active
                 if newton and step_norm > prev_step:        # no contraction: plain Gauss-Newton from here
                     newton = False
                     self.stats["newton_steps_rejected"] += 1
@@ -177,7 +179,7 @@ class SQPSolver:
             ok, error = False, exc
         if converge and not converged:
             # exactness first: the backup interior-point solver, warm-started from the SQP iterate
-            start = Iterate(w, lam_x, lam_g) if step > 1 or warm is not None else None
+            start = Iterate(point.w, point.lam_x, point.lam_g) if step > 1 or warm is not None else None
             res = self._backup_solve(p, x0, start)
             res.iterations += step
             res.qp_iterations = qp_iter
@@ -186,7 +188,8 @@ class SQPSolver:
             return BackendResult(False, "QP solver exception", 0, None, detail=str(error))
         if not ok:
             return BackendResult(False, status, step, None, qp_iterations=qp_iter)
-        return BackendResult(True, status, step, Iterate(w, lam_x, lam_g, active), qp_iterations=qp_iter,
+        return BackendResult(True, status, step, Iterate(point.w, point.lam_x, point.lam_g, point.active),
+                             qp_iterations=qp_iter,
                              cost=None if known is None else known.cost,
                              max_tilt=None if known is None else known.max_tilt,
                              finite=known is not None and known.finite)
@@ -203,22 +206,24 @@ class SQPSolver:
         return res
 
     # ---------------------------------------------------------------------------------------------
-    def qp_step(self, w: np.ndarray, p: np.ndarray, active: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray,
-                newton: bool, allow_conic: bool = True) -> QPStep:
-        """One SQP step: solve the QP at ``w`` (Riccati with active set, else the general QP solver).
+    def qp_step(self, point: Iterate, p: np.ndarray, newton: bool, allow_conic: bool = True) -> QPStep:
+        """One SQP step: solve the QP at ``point.w`` (Riccati with the active set ``point.active``, else the
+        general QP solver).  ``point.lam_g`` is read for Newton steps only, ``point.lam_x`` by the general QP
+        solver only (its warm start).
 
         With ``allow_conic=False`` a QP the Riccati solver cannot handle returns ``ok=False`` instead.
         """
-        k = self.kernel
+        k, w = self.kernel, point.w
         if k is None:
-            return self._conic_step(w, p, lam_x)
+            return self._conic_step(w, p, point.lam_x)
         ocp, lay = self.ocp, self.ocp.layout
+        active = point.active
         k.w[:] = w
         k.p[:] = p
         use_newton = newton and k.exact_hessian
         if k.exact_hessian:
-            k.lam[:] = ocp.costates(lam_g)[1:] if use_newton else 0.0
-        owned = False                                        # `active` is still the caller's array
+            k.lam[:] = ocp.costates(point.lam_g)[1:] if use_newton else 0.0
+        owned = False                                        # `active` is still point's array
         n_qp = 0
         settled = False
         while n_qp < AS_MAX_SOLVES:
@@ -239,7 +244,7 @@ class SQPSolver:
                     k.lam[:] = 0.0
                     self.stats["newton_steps_rejected"] += 1
                     continue
-                return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+                return self._conic_step(w, p, point.lam_x, n_qp, allow_conic)
             if all_free and k.beyond[0] == 0:               # nothing to drop, nothing to add
                 settled = True
                 break
@@ -261,10 +266,10 @@ class SQPSolver:
             if drop is not None:
                 active[drop] = 0
         if not settled:
-            return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+            return self._conic_step(w, p, point.lam_x, n_qp, allow_conic)
         max_tilt = float(k.max_tilt[0])                      # = ocp.max_tilt(k.w_new)
         if max_tilt > ocp.limits.tilt_ref_max + AS_TOL:   # (4.62) active: the general QP
-            return self._conic_step(w, p, lam_x, n_qp, allow_conic)
+            return self._conic_step(w, p, point.lam_x, n_qp, allow_conic)
         lam_x_new = np.zeros(lay.n_w)
         finite = True                                        # k() checked w_new and lam_g; lam_x_new is 0 ...
         if not all_free:
