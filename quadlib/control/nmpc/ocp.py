@@ -70,7 +70,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc.backend import ShiftedIterate, take_values
+from quadlib.control.nmpc.backend import Iterate, ShiftedIterate, take_values
 from quadlib.control.nmpc.codegen import BufferedCall, check_size
 from quadlib.control.nmpc.settings import NMPCSettings
 from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
@@ -464,7 +464,7 @@ class OCP:
         """Constraint multipliers shifted by one stage (costates lambda_j -> lambda_{j+1}, tilt rows alike)."""
         return take_values(lam_g, self._shift_g_index)
 
-    def shift(self, it) -> ShiftedIterate:
+    def shift(self, it: Iterate) -> ShiftedIterate:
         """The iterate shifted by one stage: the warm start of the next control period (its multipliers shifted
         when first read, :class:`ShiftedIterate`)."""
         return ShiftedIterate(it, self._shift_w_index, self._shift_g_index, self._shift_stage_index)
