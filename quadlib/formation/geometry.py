@@ -36,7 +36,7 @@ Choices where the thesis is silent or ambiguous (all documented again where they
   true relative heading psi_i - psi_L = e_ipsi + delta_i, so B_i uses cos/sin(e_ipsi + delta_i).  For
   delta_i = 0 everything is exactly (5.16)-(5.24).
 * psi_L' in (5.19)-(5.23) is the leader's Euler-angle rate taken from its state through (3.19)
-  (:func:`quadlib.vehicle.model.euler_rates`), not its body rate r.
+  (:func:`quadlib.vehicle.model.euler_rates`, its last row), not its body rate r.
 * In (5.62) v_i(k+j) is "the follower's velocity", unknown over the horizon.  We use the reference velocity
   v_i^ref(k+j) of (5.63) itself, i.e. we assume the follower tracks its reference, so the rolled error obeys
   the discretised closed loop e(k+j+1) = (I - T K) e(k+j).
@@ -58,7 +58,7 @@ import numpy as np
 from quadlib.core.validate import finite_array, non_negative
 from quadlib.formation.schedule import ShapeSchedule
 from quadlib.formation.shapes import as_offsets_3d, check_separation
-from quadlib.vehicle.model import State, euler_rates, wrap_to_pi
+from quadlib.vehicle.model import State, euler_yaw_rate, wrap_to_pi
 
 
 class FormationErrorIndex(IntEnum):
@@ -154,7 +154,7 @@ def leader_motion(x_leader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     xl = np.asarray(x_leader, float)
     v_lx, v_ly = earth_to_body(xl[..., State.XDOT], xl[..., State.YDOT], xl[..., State.PSI])
-    return v_lx, v_ly, euler_rates(xl)[..., 2]
+    return v_lx, v_ly, euler_yaw_rate(xl)
 
 
 def leader_velocity(x_leader, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:

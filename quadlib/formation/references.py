@@ -171,8 +171,8 @@ def _roll_out(pred, xf, lam_d, rate, k_diag, dt: float, yaw_offset) -> Reference
     position = desired_position(pred, lam_h)                                         # (5.64)
     velocity = body_velocity_reference_to_earth(v_body, psi_f)                       # (5.63) -> earth
     ref = np.zeros(pred.shape)
-    ref[..., [State.X, State.Y]] = position[..., :2]
-    ref[..., [State.XDOT, State.YDOT]] = velocity[..., :2]
+    ref[..., State.X:State.Y + 1] = position[..., :2]
+    ref[..., State.XDOT:State.YDOT + 1] = velocity[..., :2]
     if dim == 2:
         ref[..., State.Z] = pred[..., State.Z]
         ref[..., State.ZDOT] = pred[..., State.ZDOT]

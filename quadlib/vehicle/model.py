@@ -341,7 +341,19 @@ def euler_rates(x: np.ndarray) -> np.ndarray:
     check_not_singular(theta, "euler_rates")
     p, q, r = x[..., State.P], x[..., State.Q], x[..., State.R]
     sf, cf, tt, ct = np.sin(phi), np.cos(phi), np.tan(theta), np.cos(theta)
-    return np.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, sf / ct * q + cf / ct * r], axis=-1)
+    return np.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, _yaw_rate(sf, cf, ct, q, r)], axis=-1)
+
+
+def euler_yaw_rate(x: np.ndarray) -> np.ndarray:
+    """The yaw rate psi' [rad/s] of state(s) ``x`` (..., 12): the last row of :func:`euler_rates` (3.19), alone."""
+    phi, theta = x[..., State.PHI], x[..., State.THETA]
+    check_not_singular(theta, "euler_yaw_rate")
+    return _yaw_rate(np.sin(phi), np.cos(phi), np.cos(theta), x[..., State.Q], x[..., State.R])
+
+
+def _yaw_rate(sf, cf, ct, q, r):
+    """psi' = sin(phi)/cos(theta) q + cos(phi)/cos(theta) r, the third row of (3.19)."""
+    return sf / ct * q + cf / ct * r
 
 
 # --- rotor mixer (3.21)/(3.22) --------------------------------------------------------------------------
