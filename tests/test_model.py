@@ -13,6 +13,7 @@ from quadlib.vehicle.model import (
     euler_rate_matrix,
     euler_rate_matrix_inverse,
     euler_rates,
+    euler_yaw_rate,
     h_mes,
     hover_input,
     hover_state,
@@ -79,6 +80,8 @@ def test_attitude_kinematics_in_model_use_e_inverse(params, rng):
     rates = euler_rate_matrix_inverse(x[State.PHI], x[State.THETA]) @ x[State.P:State.R + 1]
     assert np.allclose(dynamics(x, np.zeros(4), params)[State.PHI:State.PSI + 1], rates)
     assert np.allclose(euler_rates(x), rates)
+    batch = np.stack([random_state(rng) for _ in range(7)])
+    np.testing.assert_array_equal(euler_yaw_rate(batch), euler_rates(batch)[:, 2])     # the same operations
 
 
 def test_mixer_round_trip(params, rng):
