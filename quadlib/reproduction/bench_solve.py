@@ -146,8 +146,11 @@ def compare_checkouts(other: Path, rounds: int = 5, quick: bool = False) -> dict
                     arrays.setdefault(name, {k: data[k] for k in data.files})
         if not all(Path(run["quadlib"]) == root / "quadlib" for name, root in sides.items() for run in runs[name]):
             raise RuntimeError("a worker did not import the quadlib of its checkout")
-    keys = ("formation_loop_s", "formation_solve_ms", "solve_us", "kernel_us", "overhead_us")
+    keys = ("formation_loop_s", "formation_solve_ms", "solve_us", "kernel_us")
     best = {name: {key: min(r[key] for r in rs) for key in keys} for name, rs in runs.items()}
+    for name, rs in runs.items():              # overhead: best solve - best kernel; and the runs' median rounds
+        best[name]["overhead_us"] = best[name]["solve_us"] - best[name]["kernel_us"]
+        best[name]["overhead_median_us"] = float(np.median([r["overhead_median_us"] for r in rs]))
     a, b = arrays["this"], arrays["other"]
     difference = {k: float(np.nanmax(np.abs(a[k] - b[k]))) if a[k].shape == b[k].shape else float("inf") for k in a}
     return {"this": str(here), "other": str(other), "rounds": rounds, "best": best, "runs": runs,
