@@ -45,6 +45,7 @@ in noise levels share the same underlying random stream.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from functools import cached_property
 
 import numpy as np
 
@@ -57,6 +58,7 @@ VELOCITY_STATES = (State.XDOT, State.YDOT, State.ZDOT)
 RATE_STATES = (State.P, State.Q, State.R)
 #: Position of psi inside the measurement vector of (3.29).
 Z_PSI = MEASURED_STATES.index(State.PSI)
+_VELOCITY_INDEX, _RATE_INDEX = np.array(VELOCITY_STATES), np.array(RATE_STATES)
 
 
 def _check_rng(rng) -> np.random.Generator:
@@ -124,6 +126,10 @@ class NoiseModel:
     @property
     def measurement_sigmas(self) -> np.ndarray:
         """Standard deviations of v in the order of (3.29) [x y z phi theta psi], [m, m, m, rad, rad, rad]."""
+        return self._sigmas.copy()
+
+    @cached_property
+    def _sigmas(self) -> np.ndarray:
         return np.array([self.gps_sigma_xy, self.gps_sigma_xy, self.gps_sigma_z,
                          self.ahrs_sigma_roll_pitch, self.ahrs_sigma_roll_pitch, self.ahrs_sigma_yaw])
 
@@ -151,7 +157,7 @@ class NoiseModel:
         """
         x = finite_array("x", x, (N_STATES,))
         rng = _check_rng(rng)
-        z = h_mes(x) + self.measurement_sigmas * rng.standard_normal(len(MEASURED_STATES))
+        z = h_mes(x) + self._sigmas * rng.standard_normal(len(MEASURED_STATES))
         if self.wrap_yaw:
             z[Z_PSI] = wrap_to_pi(z[Z_PSI])
         return z
@@ -166,8 +172,8 @@ class NoiseModel:
         dt = positive("dt", dt)
         rng = _check_rng(rng)
         w = rng.standard_normal(len(VELOCITY_STATES) + len(RATE_STATES))
-        x[list(VELOCITY_STATES)] += self.accel_sigma * np.sqrt(dt) * w[:len(VELOCITY_STATES)]
-        x[list(RATE_STATES)] += self.ang_accel_sigma * np.sqrt(dt) * w[len(VELOCITY_STATES):]
+        x[_VELOCITY_INDEX] += self.accel_sigma * np.sqrt(dt) * w[:len(VELOCITY_STATES)]
+        x[_RATE_INDEX] += self.ang_accel_sigma * np.sqrt(dt) * w[len(VELOCITY_STATES):]
         return x
 
 

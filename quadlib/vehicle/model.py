@@ -332,6 +332,8 @@ def euler_rate_matrix_inverse(phi: float, theta: float) -> np.ndarray:
 def wrap_to_pi(a):
     """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit)."""
     a = np.asarray(a, dtype=float)
+    if a.ndim == 0 and -np.pi < a <= np.pi:               # one angle, already inside: the usual case
+        return a
     return np.where((a > -np.pi) & (a <= np.pi), a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
 
 
