@@ -467,6 +467,13 @@ def test_a_tabulated_reference_gives_the_same_horizons_and_falls_back_off_the_gr
     off_grid = 0.0123 + offsets
     np.testing.assert_array_equal(table.states(off_grid), ref.states(off_grid))
     assert calls[-1] == (N + 1,)
+    record = np.full((200, N + 1, 12), np.nan)                 # the horizons handed out, recorded per sample
+    recording = HorizonTable(ref, t, offsets, record=record)
+    for tk in t:
+        recording.states(float(tk) + offsets)
+    np.testing.assert_array_equal(record, ref.states(t[:-1, None] + offsets))
+    with pytest.raises(ValueError, match=r"record must have shape \(K', 31, 12\)"):
+        HorizonTable(ref, t, offsets, record=np.zeros((200, N, 12)))
 
 
 def test_the_closed_loop_tabulates_the_reference_and_a_new_reference_drops_the_table():

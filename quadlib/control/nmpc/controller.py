@@ -6,6 +6,7 @@ from typing import Any
 import numpy as np
 
 from quadlib.control.nmpc.core import NMPC, NMPCSolution
+from quadlib.vehicle.model import N_STATES
 
 
 class NMPCController:
@@ -47,10 +48,11 @@ class NMPCController:
         self._reference = reference
         self._table: HorizonTable | None = None
 
-    def tabulate(self, sample_times: np.ndarray) -> None:
+    def tabulate(self, sample_times: np.ndarray, record: np.ndarray | None = None) -> None:
         """Evaluate the reference ahead for calls at ``sample_times`` [s] (K+1,); only for a reference that is a
-        function of time alone (not a formation follower's guidance, which changes with the states)."""
-        self._table = HorizonTable(self._reference, sample_times, self._offsets)
+        function of time alone (not a formation follower's guidance, which changes with the states).
+        ``record`` (K', N+1, 12): receives the horizon R_X(k) of every call at sample k < K'."""
+        self._table = HorizonTable(self._reference, sample_times, self._offsets, record=record)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -80,16 +82,27 @@ class HorizonTable:
     evaluated by ONE call ``reference.states(t_{k..k+block-1}[:, None] + jT)`` per block -- the same sums
     t_k + jT, so the same times and the same numbers (tested), at a fraction of the per-call overhead.  Times
     off the grid are passed to the reference as they are.  Memory: one block, (block, N+1, 12) floats.
+    ``record`` (K', N+1, 12), optional: row k receives the horizon returned for a call at sample k (k < K').
     """
 
-    def __init__(self, reference, sample_times, offsets: np.ndarray, block: int = 64) -> None:
+    def __init__(self, reference, sample_times, offsets: np.ndarray, block: int = 64,
+                 record: np.ndarray | None = None) -> None:
         self.reference, self.offsets, self.block = reference, np.asarray(offsets, float), int(block)
         self.sample_times = np.asarray(sample_times, float).ravel()
+        self.record = record
+        if record is not None and (record.ndim != 3 or record.shape[1:] != self.offsets.shape + (N_STATES,)):
+            raise ValueError(f"record must have shape (K', {self.offsets.size}, {N_STATES}), got {record.shape}")
         self._first = 0                                   # sample index of the block's first row
         self._times = self._states = np.empty((0,) + self.offsets.shape)   # no block evaluated yet
 
     def states(self, times: np.ndarray) -> np.ndarray:
         k = int(np.searchsorted(self.sample_times, times[0] - self.offsets[0]))
+        x_ref = self._lookup(k, times)
+        if self.record is not None and times.shape == self.offsets.shape and k < len(self.record):
+            self.record[k] = x_ref
+        return x_ref
+
+    def _lookup(self, k: int, times: np.ndarray) -> np.ndarray:
         if times.shape != self.offsets.shape or k >= self.sample_times.size:
             return self.reference.states(times)
         if not self._first <= k < self._first + len(self._times):

@@ -178,7 +178,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
 
     t = dt * np.arange(n_steps + 1)
     if hasattr(leader.controller, "tabulate"):            # an NMPC leader: its reference is a function of time
-        leader.controller.tabulate(t)
+        leader.controller.tabulate(t, record=ref_h[:, 0, :horizons[0] + 1] if record else None)   # R_X(k) (4.38)
     supervisor = None
     if sc.election is not None:
         supervisor = Supervisor(sc.election, dt, fleet_agents, guidances, _active(injectors, sc, ("input",)),
@@ -212,7 +212,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         x_ref[since, new] = fleet_agents[new].controller.reference.states(t[since])
         v_ref[since, new - 1] = e_est[since, new - 1] = np.nan
 
-    # NMPC statistics, plans and the leader's reference horizons R_X(k) (4.38)
+    # NMPC statistics and plans
     solve = {key: np.full((n_steps, n), np.nan) for key in ("solve_time", "iterations", "cost")}
     solve_ok = np.full((n_steps, n), NOT_NMPC, dtype=np.int8)
     preds = np.full((n_steps, n, max(horizons) + 1, N_STATES), np.nan) if record else None
@@ -230,8 +230,6 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         solve_ok[:, i] = np.asarray(info["success"], dtype=bool)
         if record:
             preds[:, i, :horizons[i] + 1] = info["prediction"]
-    if record and horizons[0]:
-        ref_h[:, 0, :horizons[0] + 1] = sc.reference.states(t[:-1, None] + sc.nmpc.dt * np.arange(horizons[0] + 1))
 
     # true formation quantities, relative to the leader of each sample (after an election: the new one)
     xs = stacked["x"]
