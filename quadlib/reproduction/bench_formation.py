@@ -41,7 +41,7 @@ from quadlib.simulation.agent import unbatched
 from quadlib.vehicle.model import N_STATES, State
 
 #: Sizes of the full and the quick (CI) benchmark.
-FULL = {"thesis_t_final": 10.0, "repeats": 3, "swarm_followers": 20, "swarm_t_final": 60.0,
+FULL = {"thesis_t_final": 10.0, "repeats": 7, "swarm_followers": 20, "swarm_t_final": 60.0,
         "scaling_followers": (1, 2, 4, 9, 20), "scaling_t_final": 5.0}
 QUICK = {"thesis_t_final": 0.5, "repeats": 1, "swarm_followers": 3, "swarm_t_final": 0.5,
          "scaling_followers": (1, 2), "scaling_t_final": 0.25}
