@@ -288,7 +288,8 @@ class Fleet:
         self.agents = tuple(agents)
         self.params, self.dt, self.substeps, self.integrator = params, dt, substeps, integrator
         self.filters = None
-        if _BATCHING.get() and _joinable(self.agents):
+        self.batch_guidance = _BATCHING.get()
+        if self.batch_guidance and _joinable(self.agents):
             from quadlib.estimation.ekf import EKFBatch
             self.filters = EKFBatch.join([a.estimator for a in self.agents])
 
@@ -312,7 +313,7 @@ class Fleet:
             if a.guidance is None:
                 u[i] = a.act(k, t)
         kinds = {type(agents[i].guidance) for i in guided}
-        batch = _BATCHING.get() and len(kinds) == 1 and hasattr(next(iter(kinds)), "update_all")
+        batch = self.batch_guidance and len(kinds) == 1 and hasattr(next(iter(kinds)), "update_all")
         if batch:
             next(iter(kinds)).update_all(k, t, [agents[i].guidance for i in guided],
                                          [agents[i].feedback for i in guided])
