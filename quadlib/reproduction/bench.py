@@ -301,13 +301,11 @@ def _print_study(res: dict) -> None:
 def study_main(quick: bool = False, output: Path | None = None) -> int:
     """``python -m quadlib bench --only study``: measure :func:`benchmark_study` and update (only) the
     ``study`` section of ``results/bench.json`` (or ``output``)."""
-    from quadlib.core.paths import RESULTS_DIR
-
-    path = Path(output) if output is not None else RESULTS_DIR / "bench.json"
-    res = json.loads(path.read_text()) if path.exists() else {"mode": "study only", "machine": machine_info()}
-    ok = _section(res, "study", benchmark_study, **(STUDY_QUICK if quick else STUDY_FULL))
-    res["study"]["mode"] = "quick" if quick else "full"
-    write_json_atomic(res, path)
+    def measure(res: dict) -> bool:
+        ok = _section(res, "study", benchmark_study, **(STUDY_QUICK if quick else STUDY_FULL))
+        res["study"]["mode"] = "quick" if quick else "full"
+        return ok
+    res, ok, path = update_section(output, "study", measure)
     _print_study(res)
     log.info(f"\nwrote {path}")
     return 0 if ok else 1
@@ -471,6 +469,17 @@ def _print_tables(res: dict) -> None:
             extra = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                               for k, v in t.items() if k != "met")
             log.info(f"  {'MET ' if t['met'] else 'not '} {name}: {extra}")
+
+
+def update_section(output: Path | None, label: str, measure) -> tuple[dict, bool, Path]:
+    """results/bench.json (or ``output``) with one section filled by ``measure(results) -> ok``: (results, ok, path)."""
+    from quadlib.core.paths import RESULTS_DIR
+
+    path = Path(output) if output is not None else RESULTS_DIR / "bench.json"
+    res = json.loads(path.read_text()) if path.exists() else {"mode": f"{label} only", "machine": machine_info()}
+    ok = measure(res)
+    write_json_atomic(res, path)
+    return res, ok, path
 
 
 def write_json_atomic(obj: dict, path: Path) -> Path:

@@ -25,7 +25,6 @@ load; the ratios against the baseline are the point.
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -214,13 +213,9 @@ def run_section(results: dict, quick: bool) -> bool:
 def main(quick: bool = False, output: Path | None = None) -> int:
     """``python -m quadlib bench --only formation``: measure the section and merge it into ``results/bench.json``
     (or ``output``), keeping the file's other sections."""
-    from quadlib.core.paths import RESULTS_DIR
-    from quadlib.reproduction.bench import machine_info, write_json_atomic
+    from quadlib.reproduction.bench import update_section
 
-    path = Path(output) if output is not None else RESULTS_DIR / "bench.json"
-    res = json.loads(path.read_text()) if path.exists() else {"mode": "formation only", "machine": machine_info()}
-    ok = run_section(res, quick)
-    write_json_atomic(res, path)
+    res, ok, path = update_section(output, "formation", lambda results: run_section(results, quick))
     print_section(res["formation_speed"])
     if ok:
         log.info("\n" + markdown_table(res["formation_speed"]))

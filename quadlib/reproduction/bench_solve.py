@@ -185,13 +185,9 @@ def print_section(section: dict) -> None:
 def main(quick: bool = False, output: Path | None = None) -> int:
     """``python -m quadlib bench --only solve``: measure the section and merge it into ``results/bench.json``
     (or ``output``), keeping the file's other sections."""
-    from quadlib.core.paths import RESULTS_DIR
-    from quadlib.reproduction.bench import machine_info, write_json_atomic
+    from quadlib.reproduction.bench import update_section
 
-    path = Path(output) if output is not None else RESULTS_DIR / "bench.json"
-    res = json.loads(path.read_text()) if path.exists() else {"mode": "solve only", "machine": machine_info()}
-    ok = run_section(res, quick)
-    write_json_atomic(res, path)
+    res, ok, path = update_section(output, "solve", lambda results: run_section(results, quick))
     print_section(res["solve_overhead"])
     log.info(f"\nwrote {path}")
     return 0 if ok else 1
