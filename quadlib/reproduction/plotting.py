@@ -375,17 +375,23 @@ def plot_leader_velocity_predictions(fr, state: int, title: str | None = None,
     return _finish(fig, title, ncols=3)
 
 
-def formation_animation(fr, frames: int = 80, interval_ms: int = 80):
-    """An HTML5/JS animation (``matplotlib.animation`` -> ``to_jshtml``) of the formation seen from above."""
-    from matplotlib import animation
-    fig, ax = plt.subplots(figsize=(5.5, 5), layout="constrained")
+def top_view_axes(fr, figsize: tuple, pad: float):
+    """(fig, ax, xy) of an animation seen from above: equal axes spanning every agent's path (``xy`` (K+1, n, 2)
+    [m]) with ``pad`` [m] around it."""
+    fig, ax = plt.subplots(figsize=figsize, layout="constrained")
     xy = fr.x[:, :, [State.X, State.Y]]
-    pad = 0.5
     ax.set_xlim(xy[..., 0].min() - pad, xy[..., 0].max() + pad)
     ax.set_ylim(xy[..., 1].min() - pad, xy[..., 1].max() + pad)
     ax.set_aspect("equal")
     ax.set_xlabel(state_label(State.X))
     ax.set_ylabel(state_label(State.Y))
+    return fig, ax, xy
+
+
+def formation_animation(fr, frames: int = 80, interval_ms: int = 80):
+    """An HTML5/JS animation (``matplotlib.animation`` -> ``to_jshtml``) of the formation seen from above."""
+    from matplotlib import animation
+    fig, ax, xy = top_view_axes(fr, (5.5, 5), pad=0.5)
     names = fr.agent_names
     trails = [ax.plot([], [], color=f"C{k}", lw=0.8, alpha=0.6)[0] for k in range(fr.n_agents)]
     dots = [ax.plot([], [], "o", color=f"C{k}", label=names[k])[0] for k in range(fr.n_agents)]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from quadlib.reproduction.plotting import LINK_STYLE, TIME_LABEL, figure_legend, state_label
+from quadlib.reproduction.plotting import LINK_STYLE, TIME_LABEL, figure_legend, state_label, top_view_axes
 from quadlib.simulation.formation import desired_positions
 from quadlib.simulation.formation.followers import POSITION
 from quadlib.vehicle.model import State
@@ -181,16 +181,9 @@ def swarm_animation(fr, frames: int = 60, interval_ms: int = 100) -> str:
     """An HTML5/JS animation (``FuncAnimation`` -> ``to_jshtml``, no ffmpeg needed) of the formation from above:
     agents, short trails, links from the current leader, the desired positions (open circles)."""
     from matplotlib import animation
-    fig, ax = plt.subplots(figsize=(6.0, 5.4), layout="constrained")
-    xy = fr.x[:, :, [State.X, State.Y]]
+    fig, ax, xy = top_view_axes(fr, (6.0, 5.4), pad=1.0)
     desired = desired_positions(fr)
     lead = _leaders(fr)
-    pad = 1.0
-    ax.set_xlim(xy[..., 0].min() - pad, xy[..., 0].max() + pad)
-    ax.set_ylim(xy[..., 1].min() - pad, xy[..., 1].max() + pad)
-    ax.set_aspect("equal")
-    ax.set_xlabel(state_label(State.X))
-    ax.set_ylabel(state_label(State.Y))
     n = fr.n_agents
     colours = [_colour(k, n) for k in range(n)]
     trails = [ax.plot([], [], color=colours[k], lw=0.7, alpha=0.5)[0] for k in range(n)]
