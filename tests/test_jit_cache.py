@@ -19,10 +19,10 @@ import numpy as np
 import platformdirs
 import pytest
 
-from quadlib.control.nmpc import codegen
-from quadlib.control.nmpc.codegen import CACHE_MAGIC, cache_entry_name, compile_function, jit_cache_dir
+from quadlib.core import jit
+from quadlib.core.jit import CACHE_MAGIC, cache_entry_name, compile_function, jit_cache_dir
 
-pytestmark = pytest.mark.skipif(codegen.c_compiler() is None, reason="needs a C compiler")   # CI has gcc
+pytestmark = pytest.mark.skipif(jit.c_compiler() is None, reason="needs a C compiler")   # CI has gcc
 FOREIGN_UID = 12345
 X = np.array([0.1, 0.2, 0.3])
 
@@ -44,7 +44,7 @@ def hostile_library(fn: ca.Function, marker) -> bytes:
         c, so = os.path.join(tmp, "evil.c"), os.path.join(tmp, "evil.so")
         with open(c, "w") as fh:
             fh.write(src)
-        subprocess.run([codegen.c_compiler(), "-O0", "-fPIC", "-shared", "-o", so, c, "-lm"], check=True)
+        subprocess.run([jit.c_compiler(), "-O0", "-fPIC", "-shared", "-o", so, c, "-lm"], check=True)
         with open(so, "rb") as fh:
             return fh.read()
 
@@ -61,13 +61,13 @@ def genuine_result(f) -> bool:
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     folder = tmp_path / "jit"
-    monkeypatch.setenv(codegen.JIT_DIR_ENV, str(folder))
-    monkeypatch.delenv(codegen.NO_JIT_ENV, raising=False)
+    monkeypatch.setenv(jit.JIT_DIR_ENV, str(folder))
+    monkeypatch.delenv(jit.NO_JIT_ENV, raising=False)
     return folder
 
 
 def test_default_cache_is_in_the_users_cache_dir_not_the_shared_temp_dir(monkeypatch):
-    monkeypatch.delenv(codegen.JIT_DIR_ENV, raising=False)
+    monkeypatch.delenv(jit.JIT_DIR_ENV, raising=False)
     folder = jit_cache_dir()
     assert folder == Path(platformdirs.user_cache_dir("quadlib", appauthor=False)) / "jit"
     assert not str(folder).startswith(tempfile.gettempdir())
@@ -146,7 +146,7 @@ def test_a_cache_folder_others_can_write_is_refused(cache, tmp_path, monkeypatch
         parent.mkdir()
         os.chmod(parent, 0o777)
         folder = parent / "jit"
-        monkeypatch.setenv(codegen.JIT_DIR_ENV, str(folder))
+        monkeypatch.setenv(jit.JIT_DIR_ENV, str(folder))
     folder.mkdir(mode=0o700)
     (folder / cache_entry_name(fn)).write_bytes(cache_file(hostile_library(fn, marker)))
     os.chmod(folder / cache_entry_name(fn), 0o600)

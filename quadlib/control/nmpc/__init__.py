@@ -13,7 +13,7 @@ Where things are:
 * :mod:`~quadlib.control.nmpc.sqp_solver`, :mod:`~quadlib.control.nmpc.riccati`,
   :mod:`~quadlib.control.nmpc.linesearch` -- the SQP of ``rti``/``sqp``: Riccati QP kernel, exact-penalty
   line search;
-* :mod:`~quadlib.control.nmpc.codegen` -- C compilation of the small kernels into a private cache;
+* :mod:`quadlib.core.jit` (below the package) -- C compilation of the small kernels into a private cache;
 * :mod:`~quadlib.control.nmpc.core` -- :class:`NMPC` (warm start, fallback, :class:`NMPCSolution`);
 * :mod:`~quadlib.control.nmpc.controller` -- :class:`NMPCController`, the closed-loop wrapper.
 
@@ -23,7 +23,6 @@ Solve times, speed-ups and closed-loop differences between the backends are meas
 from quadlib.control.nmpc import backends as _backends  # noqa: F401  (registers the built-in backends)
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, available_backends, register
 from quadlib.control.nmpc.backend import names as _names
-from quadlib.control.nmpc.codegen import BufferedCall, compile_function, jit_cache_dir
 from quadlib.control.nmpc.controller import NMPCController
 from quadlib.control.nmpc.core import NMPC, STATE_RANGE, NMPCSolution, unwrap_yaw_reference
 from quadlib.control.nmpc.ocp import OCP, TILT_STATES, NLPLayout, shift_stages
@@ -50,8 +49,7 @@ THESIS_BACKEND = "ipopt"
 __all__ = [
     "BACKENDS", "CONIC_QP_SOLVERS", "INPUT_REFERENCES", "INTEGRATORS", "MAX_HORIZON", "MIN_HORIZON", "NMPC",
     "OCP", "Q_TABLE_4_4", "R_TABLE_4_4", "RTI_QP_SOLVERS", "STATE_RANGE", "THESIS_BACKEND", "TILT_STATES", "Backend",
-    "BackendResult", "BufferedCall", "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution",
-    "NeighbourAvoidance",
-    "RiccatiKernel", "available_backends", "available_rti_qp_solvers", "compile_function", "jit_cache_dir",
-    "register", "shift_stages", "unwrap_yaw_reference",
+    "BackendResult", "Iterate", "NLPLayout", "NMPCController", "NMPCSettings", "NMPCSolution",
+    "NeighbourAvoidance", "RiccatiKernel", "available_backends", "available_rti_qp_solvers", "register",
+    "shift_stages", "unwrap_yaw_reference",
 ]

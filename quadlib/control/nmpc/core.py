@@ -41,7 +41,7 @@ import numpy as np
 
 from quadlib.control.nmpc import backend as registry
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate
-from quadlib.control.nmpc.codegen import jit_environment
+from quadlib.core.jit import jit_environment
 from quadlib.control.nmpc.ocp import OCP, TILT_VIOLATION_TOL
 from quadlib.control.nmpc.settings import NMPCSettings
 from quadlib.core.validate import finite_array
@@ -147,7 +147,7 @@ def build_key(settings: NMPCSettings, params: QuadParams, limits: InputLimits) -
     """Everything that determines what :class:`NMPC` builds, frozen and hashable: every field of the settings
     (horizon, dt, weights, integrator, backend, solver options, ...), the model parameters, the input
     limits, the registered backend class, and the compilation environment
-    (:func:`~quadlib.control.nmpc.codegen.jit_environment`).  Two NMPCs share a build only if their keys
+    (:func:`~quadlib.core.jit.jit_environment`).  Two NMPCs share a build only if their keys
     are equal."""
     return (_frozen(settings), _frozen(params), _frozen(limits), registry.backend_class(settings.backend),
             jit_environment())

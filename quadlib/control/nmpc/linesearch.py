@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc.codegen import BufferedCall, compile_function
+from quadlib.core.casadi_buffer import BufferedCall
+from quadlib.core.jit import compile_function
 
 if TYPE_CHECKING:
     from quadlib.control.nmpc.ocp import OCP

@@ -71,7 +71,7 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc.backend import Iterate, ShiftedIterate, take_values
-from quadlib.control.nmpc.codegen import BufferedCall, check_size
+from quadlib.core.casadi_buffer import BufferedCall, check_size
 from quadlib.control.nmpc.settings import NMPCSettings
 from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
 from quadlib.vehicle.params import InputLimits, QuadParams

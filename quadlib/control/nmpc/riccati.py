@@ -4,7 +4,7 @@ Why: the general sparse QP solvers spend most of an RTI step in the QP, and CasA
 bounds every variable with +-1e8, allocates per call and takes no dual warm start.  The Riccati kernel
 exploits what the generic solvers cannot: A_j has 38 and B_j 6 nonzeros out of 144 and 48, Q and R are
 diagonal, and in the closed loop almost no input bound is active, so one solve is one backward and one
-forward sweep, compiled once (:func:`~quadlib.control.nmpc.codegen.compile_function`) and called through
+forward sweep, compiled once (:func:`~quadlib.core.jit.compile_function`) and called through
 CasADi's buffer interface.  ``python -m quadlib bench`` measures it against the general QP solver
 (``'rti:piqp'``).
 """
@@ -13,7 +13,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc.codegen import BufferedCall, compile_function
+from quadlib.core.casadi_buffer import BufferedCall
+from quadlib.core.jit import compile_function
 from quadlib.control.nmpc.ocp import AS_TOL, OCP, TILT_STATES, strided_view
 from quadlib.vehicle.model import N_INPUTS, N_STATES
 

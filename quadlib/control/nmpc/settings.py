@@ -107,7 +107,7 @@ class NMPCSettings:
     fallback_qp_solver : ``conic`` plugin that solves the QP when the Riccati solver cannot (a tilt bound
         (4.62) is active, or the active set does not settle)
     jit : C-compile the Riccati solver and the merit function (once, cached, see
-        :func:`quadlib.control.nmpc.codegen.compile_function`); without a compiler they run, slower, in
+        :func:`quadlib.core.jit.compile_function`); without a compiler they run, slower, in
         CasADi's virtual machine with the same results
     input_reference : what the input term of (4.40) penalises: ``'zero'`` = ||U||_R^2 as printed (thesis;
         with the free end state it leaves a small constant altitude offset), or ``'hover'`` =

@@ -18,7 +18,7 @@ import numpy as np
 
 from quadlib.control.nmpc import backend as registry
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status_string
-from quadlib.control.nmpc.codegen import check_size
+from quadlib.core.casadi_buffer import check_size
 from quadlib.control.nmpc.linesearch import LS_FULL_STEP, MeritFunction, backtrack, penalty_parameter
 from quadlib.control.nmpc.ocp import AS_TOL, OCP
 from quadlib.control.nmpc.riccati import RiccatiKernel

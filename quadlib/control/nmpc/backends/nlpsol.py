@@ -7,7 +7,7 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status_string
-from quadlib.control.nmpc.codegen import check_size
+from quadlib.core.casadi_buffer import check_size
 from quadlib.control.nmpc.ocp import OCP
 from quadlib.control.nmpc.settings import NMPCSettings, merge_options
 from quadlib.vehicle.model import N_STATES

@@ -1,10 +1,10 @@
-"""C code generation for the small NMPC kernels and a private compile cache (the buffer-based calls,
-:class:`~quadlib.core.casadi_buffer.BufferedCall`, live in :mod:`quadlib.core.casadi_buffer` and are re-exported).
+"""C compilation of small CasADi kernels into a private compile cache (they are called on fixed buffers by
+:class:`~quadlib.core.casadi_buffer.BufferedCall`).
 
-Code generation is used only for the small kernels (Riccati solve, merit function), whose code does not
-grow with N (the stages are mapped), never for the whole NLP (its straight-line code grows with N and gcc
-does not finish it in useful time); without a C compiler the kernels run in CasADi's virtual machine with
-the same numbers.
+Compiled: the NMPC's small kernels (Riccati solve, merit function), whose code does not grow with N (the
+stages are mapped), and the EKF's prediction and update steps (:mod:`quadlib.estimation.ekf`); never the whole
+NLP (its straight-line code grows with N and gcc does not finish it in useful time).  Without a C compiler
+the kernels run in CasADi's virtual machine with the same numbers.
 
 Loading compiled code is safe by construction (issue 12, item 1):
 
@@ -37,8 +37,6 @@ from pathlib import Path
 
 import casadi as ca
 import platformdirs
-
-from quadlib.core.casadi_buffer import BufferedCall, check_size  # noqa: F401  (re-exported)
 
 logger = logging.getLogger(__name__)
 
