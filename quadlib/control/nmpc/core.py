@@ -41,9 +41,9 @@ import numpy as np
 
 from quadlib.control.nmpc import backend as registry
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate
-from quadlib.core.jit import jit_environment
 from quadlib.control.nmpc.ocp import OCP, TILT_VIOLATION_TOL
 from quadlib.control.nmpc.settings import NMPCSettings
+from quadlib.core.jit import jit_environment
 from quadlib.core.validate import finite_array
 from quadlib.vehicle.model import N_STATES, THETA_SINGULAR, State
 from quadlib.vehicle.params import InputLimits, QuadParams

@@ -71,8 +71,8 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc.backend import Iterate, ShiftedIterate, take_values
-from quadlib.core.casadi_buffer import BufferedCall, check_size
 from quadlib.control.nmpc.settings import NMPCSettings
+from quadlib.core.casadi_buffer import BufferedCall, check_size
 from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input
 from quadlib.vehicle.params import InputLimits, QuadParams
 

@@ -13,9 +13,10 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from quadlib.control.nmpc.ocp import AS_TOL, OCP, TILT_STATES, strided_view
 from quadlib.core.casadi_buffer import BufferedCall
 from quadlib.core.jit import compile_function
-from quadlib.control.nmpc.ocp import AS_TOL, OCP, TILT_STATES, strided_view
+from quadlib.core.sx_linalg import back_substitute, cholesky_forward
 from quadlib.vehicle.model import N_INPUTS, N_STATES
 
 
@@ -87,11 +88,11 @@ class RiccatiKernel:
         Qxx = Qh + ca.mtimes(A.T, PA)
         qu = free * (r_eff + ca.mtimes(B.T, s_vec)) - fixed_step
         qx = q_eff + ca.mtimes(A.T, s_vec)
-        L, Y = _chol_solve(Quu, ca.horzcat(Qux, qu))
+        L, Y = cholesky_forward(Quu, ca.horzcat(Qux, qu))
         Yx, yq = Y[:, :nx], Y[:, nx]
         P_new = ca.densify(ca.tril2symm(ca.tril(Qxx - ca.mtimes(Yx.T, Yx))))   # lower triangle only
         p_new = qx - ca.mtimes(Yx.T, yq)
-        KK = -_back_substitute(L, ca.horzcat(Yx, yq))                           # [K_j, k_j]
+        KK = -back_substitute(L, ca.horzcat(Yx, yq))                           # [K_j, k_j]
         ins = [acc, x, u, xn, xr, free, fix] + ([lam1] if exact_hessian else [])
         outs = [ca.vertcat(ca.vec(P_new), p_new), ca.vec(A), ca.vec(B), d, ca.vec(KK), acc]
         if exact_hessian:
@@ -172,52 +173,3 @@ class RiccatiKernel:
         """Solve with the current input buffers; ``True`` if the outputs ``w_new`` and ``lam_g`` (so ``costate``) are
         finite."""
         return self._call() and bool(np.isfinite(self._checked).all())
-
-
-def _chol_solve(M: ca.SX, rhs: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """Explicit Cholesky ``M = L L'`` of a small SPD SX matrix; returns ``(L, L^{-1} rhs)``.
-
-    A matrix that is not positive definite gives NaN (square root of a negative number), which the
-    caller detects numerically.
-    """
-    n = M.shape[0]
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        s = M[j, j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        L[j][j] = ca.sqrt(s)
-        for i in range(j + 1, n):
-            s = M[i, j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            L[i][j] = s / L[j][j]
-    cols = []
-    for c in range(rhs.shape[1]):
-        y = [None] * n
-        for i in range(n):
-            s = rhs[i, c]
-            for k in range(i):
-                s = s - L[i][k] * y[k]
-            y[i] = s / L[i][i]
-        cols.append(ca.vertcat(*y))
-    Lm = ca.SX(n, n)
-    for i in range(n):
-        for j in range(i + 1):
-            Lm[i, j] = L[i][j]
-    return Lm, ca.horzcat(*cols)
-
-
-def _back_substitute(L: ca.SX, Y: ca.SX) -> ca.SX:
-    """Solve ``L' X = Y`` for a lower-triangular SX ``L`` (explicit back substitution)."""
-    n = L.shape[0]
-    cols = []
-    for c in range(Y.shape[1]):
-        z = [None] * n
-        for i in reversed(range(n)):
-            s = Y[i, c]
-            for k in range(i + 1, n):
-                s = s - L[k, i] * z[k]
-            z[i] = s / L[i, i]
-        cols.append(ca.vertcat(*z))
-    return ca.horzcat(*cols)

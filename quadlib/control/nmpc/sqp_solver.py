@@ -18,11 +18,11 @@ import numpy as np
 
 from quadlib.control.nmpc import backend as registry
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status_string
-from quadlib.core.casadi_buffer import check_size
 from quadlib.control.nmpc.linesearch import LS_FULL_STEP, MeritFunction, backtrack, penalty_parameter
 from quadlib.control.nmpc.ocp import AS_TOL, OCP
 from quadlib.control.nmpc.riccati import RiccatiKernel
 from quadlib.control.nmpc.settings import CONIC_QP_SOLVERS, NMPCSettings, available_rti_qp_solvers
+from quadlib.core.casadi_buffer import check_size
 from quadlib.vehicle.model import N_INPUTS
 
 #: Largest number of active-set changes (Riccati solves) per QP before the general QP solver is used.

@@ -7,9 +7,9 @@ import casadi as ca
 import numpy as np
 
 from quadlib.control.nmpc.backend import Backend, BackendResult, Iterate, status_string
-from quadlib.core.casadi_buffer import check_size
 from quadlib.control.nmpc.ocp import OCP
 from quadlib.control.nmpc.settings import NMPCSettings, merge_options
+from quadlib.core.casadi_buffer import check_size
 from quadlib.vehicle.model import N_STATES
 
 _COMMON_SOLVER_OPTIONS = {"print_time": False, "error_on_fail": False}
