@@ -16,11 +16,12 @@ Two points where we deliberately depart from the thesis's text (also stated in :
   angles swapped (plus one misplaced and one missing entry in the phi-dot row).  :func:`thesis_jacobian_4_77`
   reproduces it as printed so the notebook can show the difference; the filter never uses it.
 
-Update (4.71)-(4.73) with H of (4.78) (which selects states, so H P H^T, P H^T and K H are taken by indexing).
-The gain is computed with a linear solve (no explicit inverse) and the covariance update uses the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, algebraically equal to
-(4.73) for the optimal gain but symmetric and positive definite by construction; P is symmetrised and
+Update (4.71)-(4.73) with H of (4.78).  The gain comes from a Cholesky factorisation of S (no explicit
+inverse) and the covariance update uses the Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, algebraically
+equal to (4.73) for the optimal gain but symmetric and positive definite by construction; P is symmetrised and
 checked (Cholesky) after every prediction and update, and a :class:`CovarianceError` is raised if it stops
-being symmetric positive definite.
+being symmetric positive definite.  Both steps are compiled CasADi functions evaluated for a whole batch of
+filters in one call (:mod:`quadlib.estimation.ekf_steps`, the one implementation of the equations).
 
 Measurement handling (our choices, counted in :attr:`EKF.counters`):
 
@@ -36,33 +37,26 @@ Measurement handling (our choices, counted in :attr:`EKF.counters`):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
 
-import casadi as ca
 import numpy as np
 
-from quadlib.core.casadi_buffer import BufferedCall
 from quadlib.core.validate import finite_array, non_negative, positive, positive_int, psd_matrix, spd_matrix
-from quadlib.estimation.noise import Z_PSI, NoiseModel
+from quadlib.estimation.ekf_steps import (  # noqa: F401  (transition_function re-exported: the filter's model)
+    N_MEAS,
+    BatchedStep,
+    prediction_function,
+    transition_function,
+    update_function,
+)
+from quadlib.estimation.noise import NoiseModel
 from quadlib.estimation.thesis_jacobian import (  # noqa: F401  (re-exported: the filter's Jacobian discussion)
     THESIS_4_77_APPARENT_ORDER,
     exact_continuous_jacobian,
     jacobian_comparison,
     thesis_jacobian_4_77,
 )
-from quadlib.vehicle.model import (
-    MEASURED_STATES,
-    N_INPUTS,
-    N_STATES,
-    THETA_SINGULAR,
-    SingularityError,
-    State,
-    discrete_dynamics,
-    wrap_to_pi,
-)
+from quadlib.vehicle.model import N_INPUTS, N_STATES, THETA_SINGULAR, SingularityError, State
 from quadlib.vehicle.params import QuadParams
-
-N_MEAS = len(MEASURED_STATES)
 
 #: Thesis eq. (4.79): diagonal of the per-sample process-noise covariance Q_xi (state^2 units).
 THESIS_Q_XI_DIAG = (0.05, 0.02, 0.02, 0.02, 5.0, 5.0, 0.02, 0.02, 0.0002, 0.02, 0.02, 0.0002)
@@ -161,21 +155,7 @@ class EKFSettings:
         return cls(dt=dt, Q=q, R=r, P0=P0, **overrides)
 
 
-# --- CasADi functions, built once per (params, dt, method, substeps) -------------------------------------
-
-@lru_cache(maxsize=64)
-def transition_function(params: QuadParams, dt: float, method: str = "euler", substeps: int = 1) -> ca.Function:
-    """CasADi function ``(x, u) -> (x_next, Phi)``: the prediction model (4.65)/(4.69) and its AD Jacobian.
-
-    ``Phi = d x_next / d x`` is the transition matrix used in (4.70) (``I + T dF/dX`` for one Euler step).
-    """
-    f = discrete_dynamics(params, dt, method, substeps)
-    x = ca.SX.sym("x", N_STATES)
-    u = ca.SX.sym("u", N_INPUTS)
-    x_next = f(x, u)
-    return ca.Function("ekf_transition", [x, u], [ca.densify(x_next), ca.densify(ca.jacobian(x_next, x))],
-                       ["x", "u"], ["x_next", "Phi"])
-
+# --- the transition Jacobian -----------------------------------------------------------------------------
 
 def discrete_transition_jacobian(x, u, params: QuadParams = QuadParams(), dt: float = 0.01,
                                  method: str = "euler", substeps: int = 1) -> np.ndarray:
@@ -188,37 +168,34 @@ def discrete_transition_jacobian(x, u, params: QuadParams = QuadParams(), dt: fl
 
 # --- the filter ---------------------------------------------------------------------------------------------
 
-def _check_spd(name: str, P: np.ndarray, stage: str) -> np.ndarray:
-    """Symmetrise the covariances ``P`` (n, 12, 12) and check that each is symmetric positive definite; raise
-    :class:`CovarianceError` naming ``name`` (``name[i]`` for filter i of a batch) otherwise."""
+def _check_covariance(P: np.ndarray, asymmetry: np.ndarray, pivots: np.ndarray, stage: str, rows=None) -> None:
+    """Raise :class:`CovarianceError` naming the filter (``P[i]`` for filter i of a batch) unless every new
+    covariance ``P`` (n, 12, 12) of a step is finite, was symmetric to a relative 1e-8 before being symmetrised
+    (``asymmetry`` (n,)) and is positive definite (its Cholesky ``pivots`` (n, 12) all > 0), see
+    :func:`quadlib.estimation.ekf_steps.covariance_check`; ``rows`` = the filters checked (default: all)."""
     def which(bad: np.ndarray) -> str:
-        return name if P.shape[0] == 1 else f"{name}[{int(np.flatnonzero(bad)[0])}]"
+        first = int(np.flatnonzero(bad)[0])
+        return "P" if P.shape[0] == 1 else f"P[{first if rows is None else int(rows[first])}]"
     if not np.isfinite(P).all():                    # one pass in the usual case; which filter only on failure
-        finite = np.isfinite(P).all(axis=(1, 2))
-        raise CovarianceError(f"{which(~finite)} became non-finite after the {stage}")
-    PT = P.transpose(0, 2, 1)
-    asym = np.abs(P - PT).max(axis=(1, 2)) / np.maximum(np.abs(P).max(axis=(1, 2)), 1e-300)
-    if (asym > 1e-8).any():
-        raise CovarianceError(f"{which(asym > 1e-8)} lost symmetry after the {stage} (relative asymmetry "
-                              f"{asym.max():.3g})")
-    P = 0.5 * (P + PT)
-    try:
-        np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        smallest = np.linalg.eigvalsh(P).min(axis=1)
-        raise CovarianceError(f"{which(smallest <= 0)} is not positive definite after the {stage} "
-                              f"(smallest eigenvalue {smallest.min():.3g})") from None
-    return P
+        raise CovarianceError(f"{which(~np.isfinite(P).all(axis=(1, 2)))} became non-finite after the {stage}")
+    if (asymmetry > 1e-8).any():
+        raise CovarianceError(f"{which(asymmetry > 1e-8)} lost symmetry after the {stage} (relative asymmetry "
+                              f"{asymmetry.max():.3g})")
+    if not (pivots > 0.0).all():
+        bad = ~(pivots > 0.0).all(axis=1)
+        smallest = np.linalg.eigvalsh(P[bad]).min()
+        raise CovarianceError(f"{which(bad)} is not positive definite after the {stage} (smallest eigenvalue "
+                              f"{smallest:.3g})")
 
 
-_MEASURED, _EYE, _COMPONENTS = np.array(MEASURED_STATES), np.eye(N_STATES), np.arange(N_MEAS)
 #: The event counters of a filter (see :class:`EKF`).
 COUNTERS = ("ekf_predictions", "ekf_updates", "ekf_partial_updates", "ekf_rejected_nan", "ekf_rejected_gate")
 
 
 class EKFBatch:
     """``n`` independent filters of one tuning and one model, stepped together: the equations of :class:`EKF`
-    (which is one row of a batch: there is one implementation), evaluated for every filter in one call.
+    (which is one row of a batch: there is one implementation), evaluated for every filter in one call of the
+    compiled steps of :mod:`quadlib.estimation.ekf_steps`.
 
     ``x`` (n, 12) estimates, ``P`` (n, 12, 12) covariances, ``counts`` (per counter of :data:`COUNTERS`, an (n,)
     int array), ``last_innovation`` (n, 6), ``last_status`` (n,) list.  :meth:`predict` and :meth:`update`
@@ -235,24 +212,30 @@ class EKFBatch:
         if x0.ndim != 2 or x0.shape[1] != N_STATES or x0.shape[0] < 1:
             raise ValueError(f"x0 must have shape (n, {N_STATES}) (one initial estimate per filter), got {x0.shape}")
         self.settings, self.params = settings, params
-        self._transition = transition_function(params, settings.dt, settings.method, settings.substeps)
         n = x0.shape[0]
         self.x = np.array(x0, dtype=float)
         self.P = np.repeat(np.asarray(settings.P0)[None], n, axis=0)
         self.counts = {key: np.zeros(n, dtype=np.int64) for key in COUNTERS}
         self.last_innovation = np.full((n, N_MEAS), np.nan)
         self.last_status = [""] * n
-        self._kernels: dict[int, tuple] = {}
-        self._patterns: dict[bytes, tuple] = {}
+        self._steps: dict[tuple[str, int], BatchedStep] = {}
+        self._step("predict", n), self._step("update", n)               # built in the set-up, not in the loop
 
-    def _kernel(self, n: int) -> tuple:
-        """The transition (4.69)/(4.70) of ``n`` filters as one mapped call on fixed buffers: (call, X (n, 12),
-        U (n, 4), X_next (n, 12), Phi^T (n, 12, 12)) (a column-major 12 x 12n Phi is Phi_b^T row-major)."""
-        if n not in self._kernels:
-            bufs = [np.zeros((n, N_STATES)), np.zeros((n, N_INPUTS)), np.zeros((n, N_STATES)),
-                    np.zeros((n, N_STATES, N_STATES))]
-            self._kernels[n] = (BufferedCall(self._transition.map(n), bufs[:2], bufs[2:]), *bufs)
-        return self._kernels[n]
+    def _step(self, kind: str, n: int) -> BatchedStep:
+        """The compiled ``'predict'`` or ``'update'`` step of ``n`` filters, its shared inputs (Q_xi; R_v and the
+        gate) filled in (built on first use)."""
+        key = (kind, n)
+        if key not in self._steps:
+            s = self.settings
+            if kind == "predict":
+                step = BatchedStep(prediction_function(self.params, s.dt, s.method, s.substeps), n, ("Q",))
+                step.inputs["Q"][:] = s.Q_per_sample
+            else:
+                step = BatchedStep(update_function(), n, ("R", "gate"))
+                step.inputs["R"][:] = s.R
+                step.inputs["gate"][...] = np.inf if s.innovation_gate_sigma is None else s.innovation_gate_sigma
+            self._steps[key] = step
+        return self._steps[key]
 
     def __len__(self) -> int:
         return self.x.shape[0]
@@ -283,20 +266,24 @@ class EKFBatch:
     def predict(self, u, index=None) -> None:
         """Prediction step of every (or every ``index``) filter: X^- = f(X^+, U) (4.69), P^- = Phi P^+ Phi^T +
         Q_xi (4.70) with Phi = df/dX; ``u`` (n, 4) the inputs applied over the coming period [N, N m]."""
-        rows = self._rows(index)
-        u = finite_array("u", u, (rows.size, N_INPUTS))
-        call, x_in, u_in, x_next, Phi_t = self._kernel(rows.size)                # one call for all filters
-        x_in[:], u_in[:] = self.x[rows], u
-        if not call() or not np.all(np.isfinite(x_next)):
+        rows = None if index is None else self._rows(index)
+        n = len(self) if rows is None else rows.size
+        u = finite_array("u", u, (n, N_INPUTS))
+        step = self._step("predict", n)                                          # one call for all filters
+        given, out = step.inputs, step.outputs
+        given["x"][:], given["u"][:] = (self.x, u) if rows is None else (self.x[rows], u)
+        given["P"][:] = self.P if rows is None else self.P[rows]
+        x_next = out["x_next"]
+        if not step() or not np.isfinite(x_next).all():
             raise FloatingPointError("EKF predicted state became non-finite")
         theta = x_next[:, State.THETA]
         if np.any(np.abs(theta) >= THETA_SINGULAR):
             raise SingularityError(f"EKF estimate reached the Euler-angle singularity (theta_hat = "
                                    f"{theta[np.argmax(np.abs(theta))]:.4f} rad)")
-        P = np.matmul(np.matmul(Phi_t.transpose(0, 2, 1), self.P[rows]), Phi_t) + self.settings.Q_per_sample
-        self.P[rows] = _check_spd("P", P, "prediction (4.70)")
-        self.x[rows] = x_next
-        self.counts["ekf_predictions"][rows] += 1
+        _check_covariance(out["P_next"], out["asymmetry"], out["pivots"], "prediction (4.70)", rows)
+        every = slice(None) if rows is None else rows
+        self.x[every], self.P[every] = x_next, out["P_next"]
+        self.counts["ekf_predictions"][every] += 1
 
     def update(self, z, index=None) -> list[str]:
         """Measurement update (4.71)-(4.73) of every (or every ``index``) filter with ``z`` (n, 6) =
@@ -308,67 +295,43 @@ class EKFBatch:
             raise ValueError(f"z must be a numeric array of shape ({N_MEAS},), got {z!r}") from exc
         if z.shape != (rows.size, N_MEAS):
             raise ValueError(f"z must have shape ({N_MEAS},) [x y z phi theta psi] per filter, got shape {z.shape}")
-        s = self.settings
-        self.last_innovation[rows] = np.nan
-        ok = np.isfinite(z)
-        if ok.all():                                    # the usual case: every component of every filter
-            self._fuse(rows, z, _COMPONENTS)
-            return [self.last_status[r] for r in rows]
-        usable = ok.any(axis=1) & (ok.all(axis=1) | bool(s.partial_updates))
-        self._count(rows[~usable], "rejected_nan")
-        groups = {}                                     # filters with the same finite components, fused together
-        for i in np.flatnonzero(usable):
-            groups.setdefault(ok[i].tobytes(), []).append(i)
-        for members in groups.values():
-            members = np.asarray(members)
-            self._fuse(rows[members], z[members], np.flatnonzero(ok[members[0]]))
+        finite = np.isfinite(z)
+        if finite.all():                                # the usual case: every component of every filter
+            self._fuse(rows, z, finite)
+        else:
+            usable = finite.any(axis=1) & (finite.all(axis=1) | bool(self.settings.partial_updates))
+            self.last_innovation[rows[~usable]] = np.nan
+            self._count(rows[~usable], "rejected_nan")
+            if usable.any():
+                self._fuse(rows[usable], z[usable], finite[usable])
         return [self.last_status[r] for r in rows]
 
-    def _fuse(self, rows: np.ndarray, z: np.ndarray, comps: np.ndarray) -> None:
-        """(4.71)-(4.73) for the filters ``rows`` whose measurements ``z`` have the finite components ``comps``.
-
-        H of (4.78) selects states, so H P H^T, P H^T and K H are taken by indexing (exactly the products)."""
-        s = self.settings
-        meas, R, psi, hph = self._pattern(comps)
-        x, P = self.x[rows], self.P[rows]
-        nu = z[:, comps] - x[:, meas]                                          # innovation of (4.72)
-        if psi.size:
-            nu[:, psi] = wrap_to_pi(nu[:, psi])                                # heading innovation in (-pi, pi]
-        S = P[:, hph[0], hph[1]] + R                                           # innovation covariance of (4.71)
-        self.last_innovation[rows[:, None], comps] = nu
-        gated = np.zeros(rows.size, dtype=bool)
-        if s.innovation_gate_sigma is not None:
-            gated = np.any(np.abs(nu) > s.innovation_gate_sigma * np.sqrt(np.diagonal(S, axis1=1, axis2=2)), axis=1)
-            if gated.any():
-                self._count(rows[gated], "rejected_gate")
+    def _fuse(self, rows: np.ndarray, z: np.ndarray, finite: np.ndarray) -> None:
+        """(4.71)-(4.73) for the filters ``rows`` with measurements ``z`` whose components ``finite`` (a mask of
+        the same shape, at least one per row) are fused, in one call of the compiled update; a filter whose
+        innovation fails the gate keeps its estimate."""
+        step = self._step("update", rows.size)
+        given, out = step.inputs, step.outputs
+        given["x"][:], given["P"][:] = self.x[rows], self.P[rows]
+        given["z"][:] = np.where(finite, z, 0.0)
+        given["mask"][:] = finite
+        if not step():
+            raise FloatingPointError("EKF update failed to evaluate")
+        self.last_innovation[rows] = np.where(finite, out["nu"], np.nan)     # nu of (4.72), fused components
+        gated = out["beyond_gate"] > 0
+        if gated.any():
+            self._count(rows[gated], "rejected_gate")
         go = ~gated
         if not go.any():
             return
-        rows, x, P, nu, S = rows[go], x[go], P[go], nu[go], S[go]
-        PHt = P[:, :, meas]
-        K = np.linalg.solve(S, PHt.transpose(0, 2, 1)).transpose(0, 2, 1)    # (4.71): K = P H^T S^-1
-        self.x[rows] = x + np.matmul(K, nu[:, :, None])[:, :, 0]              # (4.72)
-        IKH = np.repeat(_EYE[None], rows.size, axis=0)
-        IKH[:, :, meas] -= K                                                   # I - K H
-        KRKt = np.matmul(np.matmul(K, R), K.transpose(0, 2, 1))
-        self.P[rows] = _check_spd("P", np.matmul(np.matmul(IKH, P), IKH.transpose(0, 2, 1)) + KRKt,
-                                  "update (4.73, Joseph form)")
+        P_new = out["P_new"][go]
+        _check_covariance(P_new, out["asymmetry"][go], out["pivots"][go], "update (4.73, Joseph form)", rows[go])
+        rows, partial = rows[go], ~finite[go].all(axis=1)
+        self.x[rows], self.P[rows] = out["x_new"][go], P_new
         self.counts["ekf_updates"][rows] += 1
-        partial = comps.size < N_MEAS
-        if partial:
-            self.counts["ekf_partial_updates"][rows] += 1
-        for r in rows:
-            self.last_status[r] = "partial" if partial else "fused"
-
-    def _pattern(self, comps: np.ndarray) -> tuple:
-        """(measured states, R_v of these components, position of psi among them, the index of H P H^T in P)
-        of a set of components."""
-        key = comps.tobytes()
-        if key not in self._patterns:
-            meas = _MEASURED[comps]
-            self._patterns[key] = (meas, self.settings.R[np.ix_(comps, comps)], np.flatnonzero(comps == Z_PSI),
-                                   np.ix_(meas, meas))
-        return self._patterns[key]
+        self.counts["ekf_partial_updates"][rows[partial]] += 1
+        for r, part in zip(rows, partial):
+            self.last_status[r] = "partial" if part else "fused"
 
     def _count(self, rows: np.ndarray, status: str) -> None:
         self.counts[f"ekf_{status}"][rows] += 1

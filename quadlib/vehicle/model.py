@@ -330,7 +330,14 @@ def euler_rate_matrix_inverse(phi: float, theta: float) -> np.ndarray:
 
 
 def wrap_to_pi(a):
-    """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit)."""
+    """Wrap angle(s) ``a`` [rad] to (-pi, pi] (values already inside are returned unchanged, bit for bit).
+
+    Accepts NumPy values or a CasADi SX/MX expression (the compiled EKF update): the same rule, with NumPy's
+    ``mod`` written as C's ``fmod`` plus the divisor when negative, so both give the same numbers (tested)."""
+    if _is_casadi(a):
+        rest = ca.fmod(np.pi - a, 2.0 * np.pi)
+        rest = ca.if_else(rest < 0, rest + 2.0 * np.pi, rest)
+        return ca.if_else(ca.logic_and(a > -np.pi, a <= np.pi), a, np.pi - rest)
     a = np.asarray(a, dtype=float)
     if a.ndim == 0 and -np.pi < a <= np.pi:               # one angle, already inside: the usual case
         return a
