@@ -18,10 +18,10 @@ from quadlib.control.nmpc import (
     NMPCSettings,
     RiccatiKernel,
     available_backends,
-    compile_function,
     shift_stages,
 )
 from quadlib.control.pd import CascadePD, PDGains
+from quadlib.core.jit import compile_function
 from quadlib.simulation.closed_loop import run_closed_loop
 from quadlib.simulation.scenarios import chapter4_x0 as x0_chapter4
 from quadlib.vehicle.model import N_INPUTS, N_STATES, State, discrete_dynamics, hover_input, plant_step

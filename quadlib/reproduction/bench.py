@@ -41,9 +41,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from quadlib.control.nmpc import (BACKENDS, MIN_HORIZON, NMPC, THESIS_BACKEND, NMPCController, NMPCSettings,
-                                  jit_cache_dir)
+from quadlib.control.nmpc import BACKENDS, MIN_HORIZON, NMPC, THESIS_BACKEND, NMPCController, NMPCSettings
 from quadlib.core.io import atomic_write_text
+from quadlib.core.jit import jit_cache_dir
 from quadlib.core.validate import positive, positive_int
 from quadlib.simulation.closed_loop import Result, run_closed_loop
 from quadlib.simulation.scenarios import chapter4_x0
