@@ -280,7 +280,7 @@ def test_compiled_and_virtual_machine_kernels_agree(reference):
         assert k()
     a, b = kernels
     for name in ("w_new", "costate", "nu", "cost"):
-        assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-12), name
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)   # same operations, same order
 
 
 def test_compilation_falls_back_cleanly_and_caches(reference, tmp_path, monkeypatch):
