@@ -104,9 +104,16 @@ def update_function() -> ca.Function:
 
 
 @lru_cache(maxsize=64)
+def _compiled(fn: ca.Function) -> tuple[ca.Function, str]:
+    return compile_function(fn)
+
+
+@lru_cache(maxsize=64)
 def _compiled_map(fn: ca.Function, n: int, shared: tuple[int, ...]) -> tuple[ca.Function, str]:
-    """``fn`` mapped over ``n`` filters (the inputs ``shared`` not repeated), compiled; once per process."""
-    return compile_function(fn.map(f"{fn.name()}_{n}", "serial", n, list(shared), []))
+    """``fn`` compiled (once per machine: one file for any number of filters) and mapped over ``n`` filters by
+    CasADi (the inputs ``shared`` not repeated)."""
+    compiled, how = _compiled(fn)
+    return compiled.map(f"{fn.name()}_{n}", "serial", n, list(shared), []), how
 
 
 class BatchedStep:

@@ -184,7 +184,8 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         supervisor = Supervisor(sc.election, dt, fleet_agents, guidances, _active(injectors, sc, ("input",)),
                                 _active(injectors, sc, ("input", "measurement")),
                                 lambda j, t_e: _promote(sc, fleet_agents, guidances, slots, board, j, t_e))
-    wall0 = time.perf_counter()
+    fleet = Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt, sc.plant_integrator), sc.plant_integrator)
+    wall0 = time.perf_counter()                          # the loop's wall time: after the set-up (the fleet too)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -198,8 +199,7 @@ def run_formation(scenario: FormationScenario, progress: bool = False) -> Format
         if bar is not None:
             bar.update(1)
 
-    Fleet(fleet_agents, sc.plant_params, dt, plant_substeps(dt, sc.plant_integrator), sc.plant_integrator).run(
-        t, after_step=after_step)
+    fleet.run(t, after_step=after_step)
     if bar is not None:
         bar.close()
     for g, a in zip(guidances, fleet_agents[1:]):
