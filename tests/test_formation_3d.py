@@ -126,7 +126,7 @@ def test_planar_is_the_first_three_channels_of_3d_bit_for_bit(rng):
         e_z = h3.errors[:, E.EZ]
         np.testing.assert_allclose(h3.states[:, State.ZDOT], h2.states[:, State.ZDOT] + 3.0 * e_z, atol=1e-12)
     # the PD follower command: the altitude reference is unchanged, v_ref gains the vertical channel
-    (pv2, z2, zd2, pe2), (pv3, z3, zd3, pe3) = (pd_follower_reference(xl, xf, lam2, K),
+    (pv2, z2, zd2, _), (pv3, z3, zd3, pe3) = (pd_follower_reference(xl, xf, lam2, K),
                                                pd_follower_reference(xl, xf, lam3, np.r_[K, 3.0]))
     np.testing.assert_array_equal(pv3[:, :3], pv2)
     np.testing.assert_array_equal(z3, z2)

@@ -24,7 +24,7 @@ from quadlib.simulation.studies import (RUN_KINDS, FactorSpec, Levels, MetricSpe
                                         register_run_kind, run_study)
 from quadlib.simulation.studies.engine import SCHEDULER_ENV
 from quadlib.simulation.studies.formation_kind import FORMATION
-from quadlib.simulation.studies.store import ROWS, SERIES, SIDECAR
+from quadlib.simulation.studies.store import ROWS, SERIES
 
 
 @pytest.fixture(scope="module")

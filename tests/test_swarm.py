@@ -20,7 +20,6 @@ from quadlib.simulation.formation.swarm import (
     leader_loss_scenario,
     summary,
     swap_scenario,
-    tour_scenario,
 )
 
 #: Tolerance [m] below D_MIN allowed in the closed loop (the constraint binds on the one-period-old plans of the
@@ -144,7 +143,7 @@ def test_soft_neighbour_constraint_in_the_nlp():
 
 def test_the_swap_collides_without_avoidance_and_keeps_d_min_with_it():
     plain, avoiding = run_formation(swap_scenario(False)), run_formation(swap_scenario(True))
-    d_plain, d_avoid = plain.distances[:, 1, 2], avoiding.distances[:, 1, 2]
+    d_plain = plain.distances[:, 1, 2]
     assert d_plain.min() < 0.5 * D_MIN                       # the desired paths pass 0.3 m apart
     assert avoiding.min_distance()[0] >= D_MIN - D_MIN_TOLERANCE
     assert avoiding.min_distance_series().shape == avoiding.t.shape

@@ -383,7 +383,7 @@ def tracking_table(result, axes: Sequence[str] = ("x", "y", "z", "psi"), window:
             seg_end = switches[0] - preview_s if switches.size else math.inf
             seg = t < seg_end - _T_EPS * max(1.0, abs(seg_end)) if switches.size else np.ones(t.size, bool)
             step = seg & (t >= step_time - step_tol)
-            ts, ys, yrs, es = t[seg], y[seg], y_ref[seg], e[seg]
+            ts, yrs, es = t[seg], y_ref[seg], e[seg]
             if np.count_nonzero(step) < 2:
                 raise ValueError(f"the first yaw step [{step_time}, {seg_end}) holds fewer than 2 samples "
                                  f"(next switch {switches[0]} s, preview {preview_s} s)")
