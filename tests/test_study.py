@@ -230,6 +230,55 @@ def test_a_store_of_another_definition_is_refused(tmp_path, counting_kind):
         StudyStore.open(tmp_path / "u", first)
 
 
+def test_a_store_written_by_other_code_is_refused_not_resumed(tmp_path, counting_kind, monkeypatch):
+    from quadlib.core import fingerprint
+    from quadlib.simulation.studies import store as store_module
+
+    definition = StudyDefinition("code", counting_kind.name, {"level": (1, 2)})
+    runs = definition.runs()
+    with StudyStore.open(tmp_path / "s", definition) as store:
+        store.write_partition([execute_run(counting_kind.kind, p.run_id, p.factors, p.seed, False) for p in runs[:1]])
+    written_by = fingerprint.code_fingerprint()
+    assert json.loads((tmp_path / "s" / "_study.json").read_text())["code_fingerprint"] == written_by
+    monkeypatch.setattr(store_module, "code_fingerprint", lambda: "0123456789abcdef")     # the code was edited
+    with pytest.raises(StoreMismatchError, match=rf"computed by other code \(code fingerprint {written_by}, this "
+                                                 rf"code 0123456789abcdef.*not resumed"):
+        run_study(definition, tmp_path / "s", scheduler=f"tcp://127.0.0.1:{_free_port()}", progress=False)
+    assert counting_kind.calls() == 1                                  # nothing ran, nothing was added
+    # a partition of other code slipped into a store of this code: mixed, refused
+    with StudyStore.open(tmp_path / "t", definition) as store:
+        store.write_partition([execute_run(counting_kind.kind, p.run_id, p.factors, p.seed, False) for p in runs[1:]])
+    monkeypatch.setattr(store_module, "code_fingerprint", lambda: written_by)
+    os.replace(next((tmp_path / "t" / ROWS).iterdir()), tmp_path / "s" / ROWS / "part-00009-other-code.parquet")
+    with pytest.raises(StoreMismatchError, match="with code '0123456789abcdef'.*mixed"):
+        StudyStore.open(tmp_path / "s", definition)
+
+
+def test_the_code_fingerprint_follows_the_source_files(tmp_path, monkeypatch):
+    from quadlib.core import fingerprint
+
+    package = tmp_path / "quadlib"
+    (package / "sub").mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (package / "sub" / "data.json").write_text("{}")
+    (package / "notes.txt").write_text("not code")
+    monkeypatch.setattr(fingerprint, "PACKAGE_DIR", package)
+
+    def fresh() -> str:
+        fingerprint.code_fingerprint.cache_clear()
+        return fingerprint.code_fingerprint()
+    try:
+        first = fresh()
+        (package / "notes.txt").write_text("edited, still not code")
+        assert fresh() == first
+        (package / "sub" / "data.json").write_text('{"k": 1}')
+        second = fresh()
+        (package / "a.py").write_text("x = 2\n")
+        assert len({first, second, fresh()}) == 3
+    finally:
+        fingerprint.code_fingerprint.cache_clear()
+
+
 def test_unknown_factor_level_and_run_kind_are_refused():
     with pytest.raises(ValueError, match=r"unknown factor 'wind' for run kind 'formation'; its factors are "
                                          r"\['controller', 'follower_reference'"):

@@ -13,8 +13,11 @@ exists whole or not at all, and a rows partition is the commit of its runs.  Ope
 interrupted writer can leave behind (temporary files, series partitions without their rows partition), so
 an interrupted study leaves a consistent store and a rerun continues with the runs not stored yet.
 
-A store belongs to ONE study definition: its hash is in ``_study.json`` and in the schema metadata of every
-partition, and a store written by another definition is refused (:class:`StoreMismatchError`), never mixed.
+A store belongs to ONE study definition computed by ONE version of the code: the definition's hash and the
+code's fingerprint (:func:`quadlib.core.fingerprint.code_fingerprint`: the package's source files and the versions of
+its numerical libraries) are in ``_study.json`` and in the schema metadata of every partition, and a store written
+by another definition or by other code is refused (:class:`StoreMismatchError`), never mixed or resumed: rows that
+other code computed are not this code's results.
 While a study writes, it holds an exclusive lock on ``<store>/.lock``; a second writer is refused.
 """
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import Iterable
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from quadlib.core.fingerprint import code_fingerprint
 from quadlib.core.io import atomic_write
 from quadlib.simulation.studies.design import StudyDefinition
 from quadlib.simulation.studies.kinds import RunRecord
@@ -41,12 +45,13 @@ SERIES = "series"
 LOCK = ".lock"
 #: Format tag of ``_study.json``.
 STORE_FORMAT = "quadlib-study/1"
-#: Schema-metadata key of every partition holding the definition hash.
+#: Schema-metadata keys of every partition: the definition hash and the code fingerprint.
 HASH_KEY = b"quadlib.study.definition_hash"
+CODE_KEY = b"quadlib.study.code_fingerprint"
 
 
 class StoreMismatchError(ValueError):
-    """The folder holds a store of another study definition (or is no study store at all)."""
+    """The folder holds a store of another study definition or of other code (or is no study store at all)."""
 
 
 def _arrow_type(name: str) -> pa.DataType:
@@ -65,7 +70,8 @@ class StudyStore:
         self.definition = definition
         self._lock_fh = lock_fh
         kind = definition.kind
-        meta = {HASH_KEY: definition.definition_hash.encode(), b"quadlib.study.name": definition.name.encode()}
+        meta = {HASH_KEY: definition.definition_hash.encode(), CODE_KEY: code_fingerprint().encode(),
+                b"quadlib.study.name": definition.name.encode()}
         self.schema = pa.schema([pa.field(n, _arrow_type(t)) for n, t in kind.columns()], metadata=meta)
         self.series_schema = pa.schema([pa.field("run_id", pa.string())]
                                        + [pa.field(c, pa.float64()) for c in kind.series], metadata=meta)
@@ -94,7 +100,8 @@ class StudyStore:
             if not exists:
                 d = definition
                 text = json.dumps({"format": STORE_FORMAT, "definition_hash": d.definition_hash,
-                                   "definition": d.describe(), "columns": d.kind.columns()}, indent=2) + "\n"
+                                   "code_fingerprint": code_fingerprint(), "definition": d.describe(),
+                                   "columns": d.kind.columns()}, indent=2) + "\n"
                 atomic_write(path / SIDECAR, lambda fh: fh.write(text.encode()))
             for sub in (ROWS, SERIES):
                 (path / sub).mkdir(exist_ok=True)
@@ -153,8 +160,8 @@ class StudyStore:
 def check_store(path: str | Path, definition: StudyDefinition) -> bool:
     """Whether ``path`` holds the store of ``definition`` (``False``: no store there yet); creates nothing.
 
-    Raises :class:`StoreMismatchError` when the folder holds the store of another definition (in its
-    ``_study.json`` or in any partition's metadata) or is a non-empty folder without ``_study.json``.
+    Raises :class:`StoreMismatchError` when the folder holds the store of another definition or of other code
+    (in its ``_study.json`` or in any partition's metadata) or is a non-empty folder without ``_study.json``.
     """
     if not isinstance(definition, StudyDefinition):
         raise ValueError(f"definition must be a StudyDefinition, got {type(definition).__name__}")
@@ -174,11 +181,20 @@ def check_store(path: str | Path, definition: StudyDefinition) -> bool:
             f"the store at {str(path)!r} was written by another study definition (study {other.get('name')!r}, "
             f"hash {info.get('definition_hash')}), not by study {d.name!r} (hash {d.definition_hash}); rows of "
             f"different definitions are never mixed: use another output folder or delete that one")
+    code = code_fingerprint()
+    if info.get("code_fingerprint") != code:
+        raise StoreMismatchError(
+            f"the store at {str(path)!r} holds rows computed by other code (code fingerprint "
+            f"{info.get('code_fingerprint')}, this code {code}: quadlib's source files or the versions of "
+            f"CasADi/NumPy/SciPy differ); they are not this code's results and are not resumed: use another output "
+            f"folder or delete that one")
     for part in _parts(path / ROWS) + _parts(path / SERIES):
-        found = (pq.read_schema(part).metadata or {}).get(HASH_KEY, b"").decode()
-        if found != d.definition_hash:
-            raise StoreMismatchError(f"partition {str(part)!r} was written by study definition {found!r}, not "
-                                     f"{d.definition_hash!r}: the store is mixed; refusing it")
+        meta = pq.read_schema(part).metadata or {}
+        found, found_code = meta.get(HASH_KEY, b"").decode(), meta.get(CODE_KEY, b"").decode()
+        if found != d.definition_hash or found_code != code:
+            raise StoreMismatchError(f"partition {str(part)!r} was written by study definition {found!r} with code "
+                                     f"{found_code!r}, not {d.definition_hash!r} with {code!r}: the store is mixed; "
+                                     f"refusing it")
     return True
 
 
