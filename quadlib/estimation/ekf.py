@@ -223,7 +223,7 @@ class EKFBatch:
 
     def _step(self, kind: str, n: int) -> BatchedStep:
         """The compiled ``'predict'`` or ``'update'`` step of ``n`` filters, its shared inputs (Q_xi; R_v and the
-        gate) filled in (built on first use)."""
+        gate) filled in (those of the whole batch are built with it, others on first use)."""
         key = (kind, n)
         if key not in self._steps:
             s = self.settings
@@ -267,12 +267,12 @@ class EKFBatch:
         """Prediction step of every (or every ``index``) filter: X^- = f(X^+, U) (4.69), P^- = Phi P^+ Phi^T +
         Q_xi (4.70) with Phi = df/dX; ``u`` (n, 4) the inputs applied over the coming period [N, N m]."""
         rows = None if index is None else self._rows(index)
+        every = slice(None) if rows is None else rows                            # all filters: no index copies
         n = len(self) if rows is None else rows.size
         u = finite_array("u", u, (n, N_INPUTS))
         step = self._step("predict", n)                                          # one call for all filters
         given, out = step.inputs, step.outputs
-        given["x"][:], given["u"][:] = (self.x, u) if rows is None else (self.x[rows], u)
-        given["P"][:] = self.P if rows is None else self.P[rows]
+        given["x"][:], given["u"][:], given["P"][:] = self.x[every], u, self.P[every]
         x_next = out["x_next"]
         if not step() or not np.isfinite(x_next).all():
             raise FloatingPointError("EKF predicted state became non-finite")
@@ -281,7 +281,6 @@ class EKFBatch:
             raise SingularityError(f"EKF estimate reached the Euler-angle singularity (theta_hat = "
                                    f"{theta[np.argmax(np.abs(theta))]:.4f} rad)")
         _check_covariance(out["P_next"], out["asymmetry"], out["pivots"], "prediction (4.70)", rows)
-        every = slice(None) if rows is None else rows
         self.x[every], self.P[every] = x_next, out["P_next"]
         self.counts["ekf_predictions"][every] += 1
 
