@@ -116,23 +116,30 @@ def _compiled_map(fn: ca.Function, n: int, shared: tuple[int, ...]) -> tuple[ca.
     return compiled.map(f"{fn.name()}_{n}", "serial", n, list(shared), []), how
 
 
+def _buffer(size: tuple[int, int], lead: tuple) -> np.ndarray:
+    """Zeros for one (r, c) input or output of each of ``lead`` filters: (k,) for a k x 1 vector, () for a
+    scalar, (c, r) for a matrix (see :class:`BatchedStep`)."""
+    rows, cols = size
+    if cols == 1:
+        return np.zeros(lead + ((rows,) if rows > 1 else ()))
+    return np.zeros(lead + (cols, rows))
+
+
 class BatchedStep:
     """A step function mapped over ``n`` filters, compiled once, called on fixed buffers.
 
     ``inputs[name]`` and ``outputs[name]`` are the buffers: one row per filter ((n, k) for a k-vector, (n,)
-    for a scalar, (n, r, c) for an r x c matrix, row-major), except the inputs listed in ``shared`` (one copy
-    for all filters, without the leading n).  ``how`` says how the function runs (``compile_function``).
+    for a scalar, (n, c, r) for an r x c matrix: CasADi's column-major matrix read row-major is its transpose,
+    which the step functions undo), except the inputs listed in ``shared`` (one copy for all filters, without
+    the leading n).  ``how`` says how the function runs (``compile_function``).
     """
 
     def __init__(self, fn: ca.Function, n: int, shared: tuple[str, ...] = ()) -> None:
         shared_idx = tuple(fn.index_in(name) for name in shared)
         self.function, self.how = _compiled_map(fn, n, shared_idx)
-
-        def buffer(rows: int, cols: int, lead: tuple) -> np.ndarray:
-            return np.zeros(lead + ((rows,) if cols == 1 and rows > 1 else () if cols == 1 else (rows, cols)))
-        self.inputs = {fn.name_in(i): buffer(fn.size1_in(i), fn.size2_in(i), () if i in shared_idx else (n,))
+        self.inputs = {fn.name_in(i): _buffer(fn.size_in(i), () if i in shared_idx else (n,))
                        for i in range(fn.n_in())}
-        self.outputs = {fn.name_out(i): buffer(fn.size1_out(i), fn.size2_out(i), (n,)) for i in range(fn.n_out())}
+        self.outputs = {fn.name_out(i): _buffer(fn.size_out(i), (n,)) for i in range(fn.n_out())}
         self._call = BufferedCall(self.function, list(self.inputs.values()), list(self.outputs.values()))
 
     def __call__(self) -> bool:
