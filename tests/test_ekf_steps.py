@@ -117,3 +117,20 @@ def test_a_failed_step_changes_no_filter():
     np.testing.assert_array_equal(batch.P, P)
     assert batch.counts["ekf_predictions"].tolist() == [0, 0, 0]
     assert x[:, State.X].tolist() == [0.0, 0.01, 0.02]
+
+
+def test_without_a_compiler_the_steps_run_in_casadis_virtual_machine_with_the_same_numbers(monkeypatch):
+    rng = np.random.default_rng(4)
+    x0, u = rng.normal(0.0, 0.1, N_STATES), hover_input(PARAMS)
+    z = h_mes(x0) + rng.normal(0.0, 0.1, 6)
+    runs = []
+    for no_jit in ("", "1"):
+        monkeypatch.setenv("QUADLIB_NO_JIT", no_jit)
+        ekf = EKF(EKFSettings(dt=DT), PARAMS, x0)
+        hows = {step.how for step in ekf._batch._steps.values()}
+        assert all(h.startswith("vm:") for h in hows) if no_jit else hows <= {"compiled", "cached"}
+        ekf.update(z)
+        ekf.predict(u)
+        runs.append((ekf.x.copy(), ekf.P.copy()))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from quadlib.core.casadi_buffer import BufferedCall
-from quadlib.core.jit import compile_function
+from quadlib.core.jit import compile_function, jit_environment
 from quadlib.core.sx_linalg import back_substitute, cholesky_forward
 from quadlib.estimation.noise import Z_PSI
 from quadlib.vehicle.model import MEASURED_STATES, N_INPUTS, N_STATES, discrete_dynamics, wrap_to_pi
@@ -104,15 +104,17 @@ def update_function() -> ca.Function:
 
 
 @lru_cache(maxsize=64)
-def _compiled(fn: ca.Function) -> tuple[ca.Function, str]:
+def _compiled(fn: ca.Function, environment: tuple) -> tuple[ca.Function, str]:
+    """``fn`` compiled under ``environment`` (:func:`quadlib.core.jit.jit_environment`: a change, e.g.
+    ``QUADLIB_NO_JIT=1``, is a new build)."""
     return compile_function(fn)
 
 
 @lru_cache(maxsize=64)
-def _compiled_map(fn: ca.Function, n: int, shared: tuple[int, ...]) -> tuple[ca.Function, str]:
+def _compiled_map(fn: ca.Function, n: int, shared: tuple[int, ...], environment: tuple) -> tuple[ca.Function, str]:
     """``fn`` compiled (once per machine: one file for any number of filters) and mapped over ``n`` filters by
     CasADi (the inputs ``shared`` not repeated)."""
-    compiled, how = _compiled(fn)
+    compiled, how = _compiled(fn, environment)
     return compiled.map(f"{fn.name()}_{n}", "serial", n, list(shared), []), how
 
 
@@ -136,7 +138,7 @@ class BatchedStep:
 
     def __init__(self, fn: ca.Function, n: int, shared: tuple[str, ...] = ()) -> None:
         shared_idx = tuple(fn.index_in(name) for name in shared)
-        self.function, self.how = _compiled_map(fn, n, shared_idx)
+        self.function, self.how = _compiled_map(fn, n, shared_idx, jit_environment())
         self.inputs = {fn.name_in(i): _buffer(fn.size_in(i), () if i in shared_idx else (n,))
                        for i in range(fn.n_in())}
         self.outputs = {fn.name_out(i): _buffer(fn.size_out(i), (n,)) for i in range(fn.n_out())}
