@@ -5,8 +5,8 @@ Joseph form of the covariance update).  They are the one implementation of the f
 :class:`quadlib.estimation.ekf.EKFBatch` calls them on fixed buffers (:class:`BatchedStep`) and keeps the
 statuses, counters and errors around them.  Compiled with the NMPC's kernels
 (:func:`quadlib.core.jit.compile_function`; CasADi's virtual machine without a C compiler), one call
-predicts or updates every filter of a formation in a few microseconds, where the same steps written with
-NumPy's small-matrix operations took ten times as long.
+predicts (6 us) or updates (11 us) the three filters of the thesis's formation; the same steps written with
+NumPy's small-matrix operations took 41 and 83 us (bookkeeping included, a step now takes 21 and 39 us).
 
 Both steps end with the covariance check of the module docstring of :mod:`quadlib.estimation.ekf`
 (:func:`covariance_check`): the relative asymmetry of the new covariance before it is symmetrised, and the
