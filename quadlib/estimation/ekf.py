@@ -219,7 +219,8 @@ class EKFBatch:
         self.last_innovation = np.full((n, N_MEAS), np.nan)
         self.last_status = [""] * n
         self._steps: dict[tuple[str, int], BatchedStep] = {}
-        self._step("predict", n), self._step("update", n)               # built in the set-up, not in the loop
+        for kind in ("predict", "update"):                              # built in the set-up, not in the loop
+            self._step(kind, n)
 
     def _step(self, kind: str, n: int) -> BatchedStep:
         """The compiled ``'predict'`` or ``'update'`` step of ``n`` filters, its shared inputs (Q_xi; R_v and the
