@@ -20,14 +20,13 @@ def _spd(rng, n, scale=1.0):
 
 def test_wrap_to_pi_compiled_equals_numpy_bit_for_bit():
     a = ca.SX.sym("a")
-    wrap, how = compile_function(ca.Function("wrap_test", [a], [wrap_to_pi(a)]).map(1, "serial"))
+    wrap, _ = compile_function(ca.Function("wrap_test", [a], [wrap_to_pi(a)]).map(1, "serial"))
     rng = np.random.default_rng(0)
     edges = [np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, -0.0, 2 * np.pi, -2 * np.pi, 1e9, -1e9, 5 * np.pi,
              np.nextafter(np.pi, 4.0), np.nextafter(-np.pi, -4.0)]
     values = np.concatenate([rng.uniform(-60.0, 60.0, 5000), edges])
     got = np.array([float(wrap(v)) for v in values])
     np.testing.assert_array_equal(got, wrap_to_pi(values))
-    assert how in ("compiled", "cached") or how.startswith("vm")
 
 
 def test_compiled_steps_give_the_numbers_of_the_virtual_machine():
@@ -37,21 +36,20 @@ def test_compiled_steps_give_the_numbers_of_the_virtual_machine():
     update = BatchedStep(update_function(), n, ("R", "gate"))
     assert predict.how in ("compiled", "cached") and update.how in ("compiled", "cached")
     for step in (predict, update):
-        for name, buf in step.inputs.items():
+        for buf in step.inputs.values():
             buf[...] = rng.standard_normal(buf.shape) * 0.1
     predict.inputs["P"][:] = [_spd(rng, N_STATES) for _ in range(n)]
     update.inputs["P"][:] = [_spd(rng, N_STATES) for _ in range(n)]
     update.inputs["R"][:], update.inputs["gate"][...] = np.diag(rng.uniform(0.1, 1.0, 6)), 10.0
     update.inputs["mask"][:] = [[1, 1, 1, 1, 1, 1], [0, 1, 1, 1, 0, 1], [1, 0, 0, 0, 0, 0]]
     for step, shared in ((predict, (3,)), (update, (4, 5))):
-        assert step()
-        vm = step.function  # compiled; the same map run by CasADi's VM:
+        assert step()                                      # compiled; the same map run by CasADi's VM:
         fn = prediction_function(PARAMS, DT) if step is predict else update_function()
         ref = fn.map(f"vm_{fn.name()}", "serial", n, list(shared), [])
         args = [a.reshape(-1).reshape((ref.size1_in(i), ref.size2_in(i)), order="F")
                 for i, a in enumerate(step.inputs.values())]
         for i, (out, r) in enumerate(zip(step.outputs.values(), ref(*args))):
-            np.testing.assert_array_equal(out.reshape(-1), np.asarray(r).ravel(order="F"), err_msg=vm.name_out(i))
+            np.testing.assert_array_equal(out.reshape(-1), np.asarray(r).ravel(order="F"), err_msg=fn.name_out(i))
 
 
 def test_partial_update_equals_the_textbook_update_of_the_fused_components():

@@ -49,7 +49,7 @@ def _cpu_has_avx2() -> bool:
     """Whether this (Linux, x86-64) CPU reports AVX2 in /proc/cpuinfo; ``False`` wherever that cannot be read."""
     try:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
-            return any(line.startswith("flags") and " avx2" in line for line in fh)
+            return any(line.startswith("flags") and "avx2" in line.split() for line in fh)
     except OSError:
         return False
 
